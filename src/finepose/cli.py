@@ -256,6 +256,55 @@ def refine_cmd(
     out_console.print(f"wrote {out / 'pose.json'} and {out / 'overlay.png'}")
 
 
+# ---------------------------------------------------------------- estimate
+@app.command("estimate")
+def estimate_cmd(
+    images: list[Path] = typer.Argument(..., help="RGB images or folders of them (PNG/JPEG; grey and RGBA are converted)."),
+    library: Path = typer.Option(..., "--library", help="Exemplar library (finepose library build)."),
+    camera: Path = typer.Option(..., "--camera", help="Camera JSON (BOP camera.json or one scene_camera.json entry), the same for every image."),
+    out: Path = typer.Option(..., "--out", help="Output folder: <image>/poses.json, <image>/overlay.png, results.csv."),
+    models: Optional[Path] = typer.Option(None, "--models", help="Models of the library's objects (default: where the library was built from)."),
+    min_score: float = typer.Option(0.3, "--min-score", help="Drop detections scoring below this (0..1)."),
+    per_object: int = typer.Option(3, "--per-object", help="Region proposals per library object."),
+    max_refine: int = typer.Option(10, "--max-refine", help="At most this many (region, object) pairs refined per image."),
+    features: str = typer.Option("none", "--features", help="Fine-alignment features: none, bhog, shape-context, chamfer, ensemble."),
+    no_refine: bool = typer.Option(False, "--no-refine", help="Nearest-exemplar poses, without fine alignment."),
+    image_id: Optional[int] = typer.Option(None, "--image-id", help="Entry of a whole scene_camera.json."),
+) -> None:
+    """Find the library's objects in images: identity, visible mask and 6-DoF pose of each."""
+    from PIL import Image
+
+    from finepose.coarse.library import Library
+    from finepose.data.io import read_camera
+    from finepose.pipeline import PipelineOptions, estimate_images, list_images
+
+    files = list_images(images)
+    with Image.open(files[0]) as im0:
+        size = im0.size
+    cam = read_camera(camera, image_id=image_id, default_size=size)
+    lib = Library.load(library)
+    ms = lib.load_models(models)
+    opts = PipelineOptions(per_object=per_object, max_refine=max_refine, features=features, refine=not no_refine,
+                           min_score=min_score)
+    t = Table(title=f"finepose estimate: {len(files)} image(s), {len(ms)} objects in the library")
+    for col in ("image", "object", "score", "t (mm)", "hidden", "time s"):
+        t.add_column(col)
+    with _progress() as prog:
+        task = prog.add_task("images", total=len(files))
+
+        def shown(res) -> None:
+            if not res.estimates:
+                t.add_row(res.image.name, "(none found)", "", "", "", f"{res.time_s:.2f}")
+            for e in res.estimates:
+                t.add_row(res.image.name, f"{e.obj_id} {lib.names.get(e.obj_id, '')}", f"{e.score:.2f}",
+                          ", ".join(f"{v:.0f}" for v in e.pose.t), f"{e.extra.get('hidden_fraction', 0):.0%}", f"{res.time_s:.2f}")
+            prog.advance(task)
+
+        estimate_images(files, cam, lib, ms, out, opts, on_image=shown)
+    out_console.print(t)
+    out_console.print(f"wrote {out}/<image>/poses.json and overlay.png for {len(files)} image(s), and {out}/results.csv")
+
+
 # ---------------------------------------------------------------- synth
 def _parse_range(text: str, what: str) -> tuple[int, int]:
     try:
@@ -437,7 +486,7 @@ def library_build_cmd(
     models: Path = typer.Option(..., "--models", help="Mesh folder, BOP models folder or one mesh."),
     out: Path = typer.Option(..., "--out", help="Library file to write (.npz)."),
     scale: float = typer.Option(1.0, "--scale", help="Multiply mesh coordinates by this to get mm."),
-    views: str = typer.Option("thesis", "--views", help="thesis (181 views), ico1, ico2 or ico3."),
+    views: str = typer.Option("thesis", "--views", help="thesis (181 views, upper hemisphere), ico1, ico2, ico3; add -full for the whole sphere (objects lying on any side)."),
     crop_px: int = typer.Option(64, "--crop-px", help="Exemplar crop size (px), a multiple of 8."),
     seed: int = typer.Option(0, "--seed", help="Seed of the background samples and GMM fits."),
 ) -> None:
@@ -455,7 +504,7 @@ def library_build_cmd(
     with _progress() as prog:
         task = prog.add_task("library", total=len(ms))
         lib = build_library(ms, default_renderer(), views=views, crop_px=crop_px, seed=seed,
-                            on_object=lambda _: prog.advance(task), models_source=str(models))
+                            on_object=lambda _: prog.advance(task), models_source=str(models.resolve()), models_scale=scale)
     lib.save(out)
     dt = time.perf_counter() - t0
     out_console.print(f"wrote {out}: {len(ms)} objects, {len(lib)} exemplars ({views}), {dt:.1f} s ({dt / len(ms):.1f} s per object)")

@@ -1,5 +1,8 @@
-"""Estimators of the ``box`` tier: ``nearest-exemplar`` (the best exemplar's pose, as Seeing 3D
-Chairs does) and ``pipeline`` (coarse hypotheses refined by fine alignment, the best kept)."""
+"""Estimators of the ``box`` and ``full`` tiers: ``nearest-exemplar`` (the best exemplar's pose, as
+Seeing 3D Chairs does) and ``pipeline`` (coarse hypotheses refined by fine alignment, the best
+kept). In the ``full`` tier both run :func:`finepose.pipeline.find_objects` on the image alone
+(``pipeline`` refines, ``nearest-exemplar`` does not); its settings are options
+(``--option per_object=3`` etc., see :class:`finepose.pipeline.PipelineOptions`)."""
 
 from __future__ import annotations
 
@@ -28,13 +31,31 @@ class NearestExemplarEstimator(Estimator):
     """The pose of the best-scoring exemplar (and roll) in the box; no refinement."""
 
     name = "nearest-exemplar"
-    tiers = ("box",)
+    tiers = ("box", "full")
     has_coarse = True
+    refines = False
 
-    def __init__(self, models, library: str | None = None, views: str = "thesis", silhouette_weight: float = 1.0, **kw):
+    def __init__(self, models, library: str | None = None, views: str = "thesis", silhouette_weight: float = 0.0, **kw):
+        from dataclasses import fields
+
+        from finepose.pipeline import PipelineOptions
+
+        names = {f.name: f for f in fields(PipelineOptions)}
+        pipe = {k: kw.pop(k) for k in list(kw) if k in names}
         super().__init__(models, **kw)
         self.library = _library(models, library, views)
         self.silhouette_weight = float(silhouette_weight)
+        defaults = PipelineOptions()
+        for k, v in pipe.items():
+            d = getattr(defaults, k)
+            pipe[k] = tuple(float(x) for x in v) if isinstance(d, tuple) else type(d)(v)
+        pipe["refine"] = self.refines
+        self.pipeline_options = PipelineOptions(**pipe)
+
+    def estimate_image(self, image, camera) -> list[Estimate]:
+        from finepose.pipeline import find_objects
+
+        return find_objects(image, camera, self.library, self.models, self.pipeline_options)
 
     def estimate_target(self, image, camera, target: TargetInput) -> Estimate:
         from finepose.coarse.identify import coarse_hypotheses, segment_in_box
@@ -57,13 +78,17 @@ class PipelineEstimator(NearestExemplarEstimator):
     """Coarse hypotheses from the exemplars, the best ``top_k`` refined, the best fit kept."""
 
     name = "pipeline"
-    tiers = ("box",)
+    tiers = ("box", "full")
+    refines = True
 
-    def __init__(self, models, library: str | None = None, views: str = "thesis", top_k: int = 3, features: str = "none",
-                 silhouette_weight: float = 1.0, **kw):
+    def __init__(self, models, library: str | None = None, views: str = "thesis", top_k: int | None = None, features: str = "none",
+                 silhouette_weight: float = 0.0, **kw):
         super().__init__(models, library=library, views=views, silhouette_weight=silhouette_weight, **kw)
-        self.top_k = int(top_k)
+        self.top_k = int(top_k) if top_k is not None else 3
         self.features = features
+        self.pipeline_options.features = features
+        if top_k is not None:
+            self.pipeline_options.top_k = int(top_k)
 
     def estimate_target(self, image, camera, target: TargetInput) -> Estimate:
         from finepose.coarse.identify import coarse_hypotheses, segment_in_box

@@ -69,29 +69,53 @@ def segment_in_box(image: np.ndarray, box: Sequence[float], iterations: int = 4,
     return out
 
 
+def library_rolls(library: Library) -> tuple[float, ...]:
+    """The rolls to try by default: -40..40 deg for upper-hemisphere libraries (upright objects, a
+    level-ish camera), every 10 deg round for whole-sphere ones."""
+    from finepose.coarse.library import full_sphere
+
+    return tuple(float(r) for r in range(0, 360, 10)) if full_sphere(library.views) else tuple(float(r) for r in DEFAULT_ROLLS_DEG)
+
+
+def _zscore(x: np.ndarray) -> np.ndarray:
+    return (x - x.mean()) / (x.std() + 1e-9)
+
+
 def coarse_hypotheses(
     library: Library,
     image: np.ndarray,
     camera: Camera,
     box: Sequence[float],
     obj_ids: Sequence[int] | None = None,
-    rolls_deg: Sequence[float] = DEFAULT_ROLLS_DEG,
+    rolls_deg: Sequence[float] | None = None,
     top_k: int = 5,
     mask: np.ndarray | None = None,
-    silhouette_weight: float = 1.0,
+    silhouette_weight: float = 0.0,
+    iou_weight: float = 1.5,
+    appearance_weight: float = 1.0,
 ) -> list[Hypothesis]:
     """Score the region ``box`` of ``image`` against the exemplars (of ``obj_ids``, default all) at
-    every roll, best first. A roll is tried by turning the image crop back, not by rendering.
+    every roll (``rolls_deg``, default :func:`library_rolls`), best first. A roll is tried by turning
+    the image crop back, not by rendering.
 
-    With the object's ``mask`` the crop is cut out on black, as the exemplars are rendered, and the
-    mask's silhouette HOG is compared with the exemplars' (cosine similarity, weighted by
-    ``silhouette_weight`` against the z-scored LDA appearance score)."""
+    The score sums, each z-scored over all (exemplar, roll) pairs: ``appearance_weight`` x the
+    whitened-HOG LDA score of the grey crop and, with the object's ``mask`` (then the crop is cut out
+    on black, as the exemplars are rendered), ``silhouette_weight`` x the cosine similarity of the
+    mask's HOG with the exemplar silhouettes' and ``iou_weight`` x the IoU of the mask with the
+    exemplar silhouettes (32 px square crops). (Defaults measured on LM-O, box tier with the
+    GrabCut mask of :func:`segment_in_box`: a hypothesis within 30 deg among the best 3 for 59% of
+    targets, against 48% with appearance and silhouette HOG alone.)"""
     import cv2
 
+    from finepose.coarse.library import SIL_PX
+
+    rolls = library_rolls(library) if rolls_deg is None else tuple(float(r) for r in rolls_deg)
     gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
     if mask is not None:
         gray = np.where(mask, gray, 0).astype(np.uint8)
-        sil_crop = square_crop(mask.astype(np.uint8) * 255, tuple(box), library.crop_px)
+        m8 = mask.astype(np.uint8) * 255
+        sil_crop = square_crop(m8, tuple(box), library.crop_px)
+        sil_small = square_crop(m8, tuple(box), SIL_PX)
     crop = square_crop(gray, tuple(box), library.crop_px)
     allowed = np.ones(len(library), bool) if obj_ids is None else np.isin(library.obj_ids, list(obj_ids))
     idx = np.nonzero(allowed)[0]
@@ -100,27 +124,31 @@ def coarse_hypotheses(
     W, b = library.lda_w[idx], library.lda_b[idx]
     S = library.hog_sil[idx]
     S = S / np.maximum(np.linalg.norm(S, axis=1, keepdims=True), 1e-9)
+    X = library.silhouettes[idx].astype(np.float32)
+    X_area = X.sum(axis=1)
     centre = (library.crop_px / 2.0, library.crop_px / 2.0)
-    cand = []
-    for roll in rolls_deg:
+    centre_s = (SIL_PX / 2.0, SIL_PX / 2.0)
+    app, sil, iou = [], [], []
+    for roll in rolls:
         # Content turned by +roll (x towards y) is undone by turning it back: cv2's positive angle.
         M = cv2.getRotationMatrix2D(centre, float(roll), 1.0)
-        turned = cv2.warpAffine(crop, M, (library.crop_px, library.crop_px), flags=cv2.INTER_LINEAR)
-        scores = W @ hog_features(turned) + b
-        if mask is not None and silhouette_weight > 0:
-            scores = (scores - scores.mean()) / (scores.std() + 1e-9)
+        app.append(W @ hog_features(cv2.warpAffine(crop, M, (library.crop_px, library.crop_px), flags=cv2.INTER_LINEAR)) + b)
+        if mask is not None:
             st = hog_features(cv2.warpAffine(sil_crop, M, (library.crop_px, library.crop_px), flags=cv2.INTER_LINEAR))
-            sim = S @ (st / max(np.linalg.norm(st), 1e-9))
-            scores = scores + silhouette_weight * (sim - sim.mean()) / (sim.std() + 1e-9)
-        for j in np.argsort(-scores)[:top_k]:
-            cand.append((float(scores[j]), int(idx[j]), float(roll)))
-    cand.sort(key=lambda c: -c[0])
-    out, seen = [], set()
-    for score, e, roll in cand:
-        if (e, roll) in seen:
-            continue
-        seen.add((e, roll))
-        out.append(Hypothesis(int(library.obj_ids[e]), e, roll, score, exemplar_pose(library, e, roll, camera, box)))
-        if len(out) >= top_k:
-            break
+            sil.append(S @ (st / max(np.linalg.norm(st), 1e-9)))
+            Ms = cv2.getRotationMatrix2D(centre_s, float(roll), 1.0)
+            q = (cv2.warpAffine(sil_small, Ms, (SIL_PX, SIL_PX), flags=cv2.INTER_LINEAR) > 127).reshape(-1).astype(np.float32)
+            inter = X @ q
+            iou.append(inter / np.maximum(X_area + q.sum() - inter, 1.0))
+    scores = appearance_weight * _zscore(np.stack(app))  # (rolls, exemplars)
+    if mask is not None:
+        if silhouette_weight:
+            scores = scores + silhouette_weight * _zscore(np.stack(sil))
+        if iou_weight:
+            scores = scores + iou_weight * _zscore(np.stack(iou))
+    out = []
+    for k in np.argsort(-scores.ravel())[:top_k]:
+        ri, j = np.unravel_index(k, scores.shape)
+        e, roll = int(idx[j]), rolls[ri]
+        out.append(Hypothesis(int(library.obj_ids[e]), e, roll, float(scores[ri, j]), exemplar_pose(library, e, roll, camera, box)))
     return out

@@ -24,7 +24,8 @@ from finepose.models.object_model import ObjectModel
 from finepose.render.renderer import Renderer
 
 LIBRARY_FORMAT = "finepose-library"
-LIBRARY_VERSION = 1
+LIBRARY_VERSION = 2
+SIL_PX = 32  # side of the stored exemplar silhouettes (binary, for silhouette IoU)
 HOG_CELL = 8
 HOG_BLOCK = 2
 HOG_BINS = 9
@@ -58,6 +59,7 @@ class Library:
 
     Arrays are stacked over all exemplars (E of them): ``obj_ids`` (E,), ``azimuth_deg``,
     ``elevation_deg`` (E,), ``hog`` (E, D) appearance HOG, ``hog_sil`` (E, D) silhouette HOG,
+    ``silhouettes`` (E, SIL_PX * SIL_PX) uint8 0/1 silhouette in the same square crop,
     ``lda_w`` (E, D) whitened-HOG LDA weights and ``lda_b`` (E,) biases, ``side_distance`` (E,) the
     silhouette's larger side (px) times the render distance (mm), at focal ``focal_px``: a
     box of side ``s`` px seen with focal ``f`` puts the object at ``side_distance * f / focal_px / s`` mm, ``center_offset`` (E, 2) the projected model origin relative to the silhouette box centre
@@ -70,6 +72,7 @@ class Library:
     elevation_deg: np.ndarray
     hog: np.ndarray
     hog_sil: np.ndarray
+    silhouettes: np.ndarray
     lda_w: np.ndarray
     lda_b: np.ndarray
     side_distance: np.ndarray
@@ -78,6 +81,7 @@ class Library:
     focal_px: float
     views: str
     models_source: str
+    models_scale: float = 1.0
     names: dict[int, str] = field(default_factory=dict)
     colors: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
     background: dict[str, np.ndarray] = field(default_factory=dict)
@@ -85,6 +89,20 @@ class Library:
 
     def __len__(self) -> int:
         return len(self.obj_ids)
+
+    def load_models(self, models: str | Path | None = None) -> dict[int, ObjectModel]:
+        """The library's object models: from ``models`` (a models path) or from where the library
+        was built from (``models_source``, at ``models_scale``); only the library's objects."""
+        from finepose.models import load_models
+
+        src = Path(models) if models is not None else Path(self.models_source)
+        if models is None and not src.exists():
+            raise FineposeError(f"the library was built from {self.models_source}, which is not here: pass --models")
+        ms = load_models(src, scale=self.models_scale)
+        missing = sorted(set(self.object_ids) - set(ms))
+        if missing:
+            raise FineposeError(f"{src}: has no models of the library's object ids {missing}")
+        return {k: m for k, m in ms.items() if k in set(self.object_ids)}
 
     @property
     def object_ids(self) -> list[int]:
@@ -99,9 +117,10 @@ class Library:
         meta = {
             "format": LIBRARY_FORMAT, "version": LIBRARY_VERSION, "crop_px": self.crop_px,
             "focal_px": self.focal_px, "views": self.views, "models_source": self.models_source,
+            "models_scale": self.models_scale,
             "names": {str(k): v for k, v in self.names.items()}, "color_objects": sorted(self.colors),
         }
-        arrays = {k: getattr(self, k) for k in ("obj_ids", "azimuth_deg", "elevation_deg", "hog", "hog_sil", "lda_w", "lda_b",
+        arrays = {k: getattr(self, k) for k in ("obj_ids", "azimuth_deg", "elevation_deg", "hog", "hog_sil", "silhouettes", "lda_w", "lda_b",
                                                  "side_distance", "center_offset", "hog_mean")}
         for obj_id, g in self.colors.items():
             for k, v in g.items():
@@ -132,21 +151,33 @@ class Library:
         colors = {int(o): {k: z[f"color_{o}_{k}"] for k in ("weights", "means", "covariances")} for o in meta["color_objects"]}
         background = {k: z[f"background_{k}"] for k in ("weights", "means", "covariances") if f"background_{k}" in z}
         return cls(
-            obj_ids=z["obj_ids"], azimuth_deg=z["azimuth_deg"], elevation_deg=z["elevation_deg"], hog=z["hog"], hog_sil=z["hog_sil"],
+            obj_ids=z["obj_ids"], azimuth_deg=z["azimuth_deg"], elevation_deg=z["elevation_deg"], hog=z["hog"], hog_sil=z["hog_sil"], silhouettes=z["silhouettes"],
             lda_w=z["lda_w"], lda_b=z["lda_b"], side_distance=z["side_distance"], center_offset=z["center_offset"], crop_px=int(meta["crop_px"]),
             focal_px=float(meta["focal_px"]), views=meta["views"],
-            models_source=meta["models_source"], names={int(k): v for k, v in meta["names"].items()}, colors=colors,
+            models_source=meta["models_source"], models_scale=float(meta.get("models_scale", 1.0)), names={int(k): v for k, v in meta["names"].items()}, colors=colors,
             background=background, hog_mean=z["hog_mean"],
         )
 
 
+VIEW_SETS = ("thesis", "ico1", "ico2", "ico3", "thesis-full", "ico1-full", "ico2-full", "ico3-full")
+
+
 def viewpoint_set(name: str, distance_mm: float) -> list[Viewpoint]:
-    """``thesis`` (181 views), ``ico2`` (89) or ``ico3`` (337): upper-hemisphere sets."""
-    if name == "thesis":
-        return thesis_viewpoints(distance_mm)
-    if name in ("ico1", "ico2", "ico3"):
-        return icosphere_viewpoints(int(name[3]), "upper", distance_mm)
-    raise FineposeError(f"--views must be thesis, ico1, ico2 or ico3, got {name!r}")
+    """``thesis`` (181 views), ``ico1`` (26), ``ico2`` (89) or ``ico3`` (337): upper-hemisphere sets
+    (objects standing upright, the model's z up); with ``-full`` (326, 42, 162, 642 views) the whole
+    sphere, for objects that may lie on any side."""
+    if name not in VIEW_SETS:
+        raise FineposeError(f"--views must be one of {', '.join(VIEW_SETS)}, got {name!r}")
+    base, _, full = name.partition("-")
+    hemi = "full" if full else "upper"
+    if base == "thesis":
+        return thesis_viewpoints(distance_mm, hemi)
+    return icosphere_viewpoints(int(base[3]), hemi, distance_mm)
+
+
+def full_sphere(views: str) -> bool:
+    """Whether a view set covers the whole sphere (then every roll is possible too)."""
+    return views.endswith("-full")
 
 
 def _fit_gmm(samples: np.ndarray, k: int, seed: int) -> dict[str, np.ndarray]:
@@ -157,7 +188,21 @@ def _fit_gmm(samples: np.ndarray, k: int, seed: int) -> dict[str, np.ndarray]:
     return {"weights": g.weights_, "means": g.means_, "covariances": g.covariances_}
 
 
-def _lab(rgb: np.ndarray) -> np.ndarray:
+def gmm_log_likelihood(gmm: Mapping[str, np.ndarray], X: np.ndarray) -> np.ndarray:
+    """Log density (N,) of samples ``X`` (N, D) under a full-covariance GMM given as ``weights``
+    (K,), ``means`` (K, D) and ``covariances`` (K, D, D)."""
+    X = np.asarray(X, np.float64)
+    out = []
+    for w, mu, cov in zip(gmm["weights"], gmm["means"], gmm["covariances"]):
+        L = np.linalg.cholesky(cov)
+        z = np.linalg.solve(L, (X - mu).T)
+        logdet = 2.0 * np.log(np.diag(L)).sum()
+        out.append(np.log(w) - 0.5 * (np.einsum("ij,ij->j", z, z) + logdet + X.shape[1] * np.log(2 * np.pi)))
+    return np.logaddexp.reduce(np.stack(out, 1), axis=1)
+
+
+def lab_colors(rgb: np.ndarray) -> np.ndarray:
+    """CIE Lab (OpenCV's 8-bit scaling) of RGB colours (..., 3) uint8, as float (N, 3)."""
     import cv2
 
     return cv2.cvtColor(rgb.reshape(-1, 1, 3).astype(np.uint8), cv2.COLOR_RGB2LAB).reshape(-1, 3).astype(np.float64)
@@ -188,6 +233,7 @@ def build_library(
     seed: int = 0,
     on_object: Callable[[int], None] | None = None,
     models_source: str = "",
+    models_scale: float = 1.0,
 ) -> Library:
     """Render and describe every object's exemplar views and train the classifiers (see the module
     doc). Whitened-HOG LDA: one shared covariance over exemplars and natural-image background crops,
@@ -199,7 +245,7 @@ def build_library(
     from finepose.data.synth import _photos
 
     focal = 600.0
-    rows: dict[str, list] = {k: [] for k in ("obj_ids", "az", "el", "hog", "hog_sil", "size", "offset")}
+    rows: dict[str, list] = {k: [] for k in ("obj_ids", "az", "el", "hog", "hog_sil", "sil", "size", "offset")}
     colors: dict[int, dict[str, np.ndarray]] = {}
     names = {}
     render_px = 4 * crop_px
@@ -220,6 +266,7 @@ def build_library(
             gray = cv2.cvtColor(res.rgb, cv2.COLOR_RGB2GRAY)
             rows["hog"].append(hog_features(square_crop(gray, box, crop_px)))
             rows["hog_sil"].append(hog_features(square_crop(mask.astype(np.uint8) * 255, box, crop_px)))
+            rows["sil"].append((square_crop(mask.astype(np.uint8) * 255, box, SIL_PX) > 127).reshape(-1))
             side = max(box[2], box[3])
             origin = cam.project(pose.apply(np.zeros((1, 3))))[0]
             centre = np.array([box[0] + box[2] / 2.0, box[1] + box[3] / 2.0])
@@ -231,7 +278,7 @@ def build_library(
             rows["offset"].append((origin - centre) / side)
             obj_px.append(res.rgb[mask][:: max(1, mask.sum() // 400)])
         if m.has_color and obj_px:
-            colors[int(obj_id)] = _fit_gmm(_lab(np.concatenate(obj_px)), 5, seed)
+            colors[int(obj_id)] = _fit_gmm(lab_colors(np.concatenate(obj_px)), 5, seed)
         if on_object is not None:
             on_object(int(obj_id))
     if not rows["hog"]:
@@ -243,11 +290,12 @@ def build_library(
     S = np.cov((pool - mu).T) + 0.01 * np.eye(pool.shape[1])
     W = np.linalg.solve(S, (X - mu).T).T
     b = -0.5 * np.einsum("ij,ij->i", W, X + mu)
-    bg = _fit_gmm(_lab(np.concatenate([p.reshape(-1, 3)[::37] for p in _photos()])), 8, seed)
+    bg = _fit_gmm(lab_colors(np.concatenate([p.reshape(-1, 3)[::37] for p in _photos()])), 8, seed)
     return Library(
         obj_ids=np.array(rows["obj_ids"], np.int32), azimuth_deg=np.array(rows["az"]), elevation_deg=np.array(rows["el"]),
-        hog=X.astype(np.float32), hog_sil=np.stack(rows["hog_sil"]).astype(np.float32), lda_w=W.astype(np.float32),
+        hog=X.astype(np.float32), hog_sil=np.stack(rows["hog_sil"]).astype(np.float32),
+        silhouettes=np.stack(rows["sil"]).astype(np.uint8), lda_w=W.astype(np.float32),
         lda_b=b.astype(np.float32), side_distance=np.array(rows["size"]), center_offset=np.array(rows["offset"]), crop_px=crop_px,
-        focal_px=focal, views=views, models_source=models_source, names=names, colors=colors,
+        focal_px=focal, views=views, models_source=models_source, models_scale=models_scale, names=names, colors=colors,
         background=bg, hog_mean=mu.astype(np.float32),
     )

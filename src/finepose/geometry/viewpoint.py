@@ -104,11 +104,17 @@ def pose_to_viewpoint(pose: Pose, ray_correction: bool = True) -> Viewpoint:
     return Viewpoint(float(az % 360.0), float(el), float(roll), d)
 
 
-def thesis_viewpoints(distance_mm: float = 1000.0) -> list[Viewpoint]:
+def thesis_viewpoints(distance_mm: float = 1000.0, hemisphere: str = "upper") -> list[Viewpoint]:
     """The thesis's 181 exemplar views: azimuth every 10 deg at elevations 0, 15, 30, 45, 60, plus
-    one top view (elevation 90)."""
-    views = [Viewpoint(float(az), float(el), 0.0, distance_mm) for el in (0, 15, 30, 45, 60) for az in range(0, 360, 10)]
+    one top view (elevation 90). ``hemisphere="full"`` mirrors the grid below the equator too (326
+    views: elevations -60..60 and both poles), for objects that may lie on any side."""
+    if hemisphere not in ("upper", "full"):
+        raise ValueError(f"hemisphere must be 'upper' or 'full', got {hemisphere!r}")
+    els = (0, 15, 30, 45, 60) if hemisphere == "upper" else (-60, -45, -30, -15, 0, 15, 30, 45, 60)
+    views = [Viewpoint(float(az), float(el), 0.0, distance_mm) for el in els for az in range(0, 360, 10)]
     views.append(Viewpoint(0.0, 90.0, 0.0, distance_mm))
+    if hemisphere == "full":
+        views.append(Viewpoint(0.0, -90.0, 0.0, distance_mm))
     return views
 
 

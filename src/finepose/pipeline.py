@@ -1,0 +1,246 @@
+"""The whole system on one image (SPEC §4-6): region proposals, identification and coarse pose from
+the exemplar library, fine alignment of the best hypotheses, non-maximum suppression and the
+depth order of what is left (who hides whom, and each object's visible mask)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from finepose.coarse.library import Library
+from finepose.errors import FineposeError
+from finepose.estimate import Estimate
+from finepose.geometry.camera import Camera
+from finepose.models.object_model import ObjectModel
+from finepose.propose.proposal import Proposal, mask_box, mask_iou
+from finepose.render.renderer import Renderer, default_renderer
+
+
+@dataclass
+class PipelineOptions:
+    """Settings of :func:`find_objects`.
+
+    Attributes:
+        per_object: proposals per library object (windows of its colour evidence).
+        candidates: candidate objects tried per proposal.
+        top_k: coarse hypotheses (exemplar, roll) refined per (proposal, object).
+        max_refine: at most this many (proposal, object) pairs are refined per image, the
+            strongest proposals first (bounds the time per image).
+        features: fine-alignment correspondence source (see :func:`finepose.fine.refine`).
+        refine: False gives the nearest-exemplar baseline: the best hypothesis's pose, unrefined.
+        min_score: estimates scoring below are dropped (0..1, the fit score of the refinement).
+        nms_iou: an estimate whose rendered silhouette overlaps a better one's by this IoU or more
+            is dropped: two objects do not fill the same pixels.
+        depth_range_mm: depths the objects may be at (sets the proposal window sizes).
+        box_pad_frac: the proposal box is widened by this share of its side on every side before
+            fine alignment (a proposal often misses a stretch of the object).
+    """
+
+    per_object: int = 3
+    candidates: int = 2
+    top_k: int = 2
+    max_refine: int = 10
+    features: str = "none"
+    refine: bool = True
+    min_score: float = 0.0
+    nms_iou: float = 0.3
+    depth_range_mm: tuple[float, float] = (300.0, 2000.0)
+    box_pad_frac: float = 0.15
+
+
+def _padded_box(box: Sequence[float], frac: float, camera: Camera) -> tuple[float, float, float, float]:
+    x, y, w, h = (float(v) for v in box)
+    p = frac * max(w, h)
+    x0, y0 = max(x - p, 0.0), max(y - p, 0.0)
+    x1, y1 = min(x + w + p, float(camera.width)), min(y + h + p, float(camera.height))
+    return (x0, y0, x1 - x0, y1 - y0)
+
+
+def find_objects(
+    image: np.ndarray,
+    camera: Camera,
+    library: Library,
+    models: Mapping[int, ObjectModel],
+    options: PipelineOptions | None = None,
+    proposals: Sequence[Proposal] | None = None,
+    renderer: Renderer | None = None,
+) -> list[Estimate]:
+    """Every library object found in ``image`` (H, W, 3) RGB uint8 seen by ``camera``, best first.
+
+    ``models`` maps object ids to their models (those of the library; extra ones are ignored).
+    ``proposals`` replaces the classical proposals (e.g. CNN ones). Each :class:`Estimate` has the
+    pose, ``score`` (0..1; the refinement's fit: silhouette IoU with the object's segmentation and
+    edge support), ``box`` (the projected model's visible box), ``coarse_pose``, and in ``extra``:
+    ``mask`` (H, W bool, the pixels where this object is in front), ``hidden_fraction`` (share of
+    its silhouette that objects in front hide), ``in_front_of`` / ``behind`` (indices into the
+    returned list), ``proposal_score``, ``exemplar``, ``roll_deg``.
+    """
+    from finepose.coarse.identify import coarse_hypotheses
+    from finepose.fine.refine import refine
+    from finepose.propose.classical import propose_regions
+
+    opt = options or PipelineOptions()
+    camera.check_image(image, "image")
+    renderer = renderer or default_renderer()
+    lib_ids = [o for o in library.object_ids if o in models]
+    if not lib_ids:
+        raise FineposeError("none of the library's objects has a model")
+    t0 = time.perf_counter()
+    if proposals is None:
+        proposals = propose_regions(image, camera, library, {o: models[o].diameter_mm for o in lib_ids}, obj_ids=lib_ids,
+                                    per_object=opt.per_object, depth_range_mm=opt.depth_range_mm)
+    pairs = [(p, o) for p in sorted(proposals, key=lambda p: -p.score) for o in p.obj_ids[: opt.candidates] if o in models]
+    pairs = pairs[: opt.max_refine]
+    found: list[Estimate] = []
+    for p, o in pairs:
+        hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=[o], top_k=opt.top_k, mask=p.mask)
+        if not hyps:
+            continue
+        extra = {"proposal_score": p.score, "exemplar": hyps[0].exemplar, "roll_deg": hyps[0].roll_deg}
+        if not opt.refine:
+            h = hyps[0]
+            found.append(Estimate(o, h.pose, score=p.score, coarse_pose=h.pose, box=p.box, extra=extra))
+            continue
+        box = _padded_box(p.box, opt.box_pad_frac, camera)
+        best = None
+        for h in hyps:
+            est = refine(image, camera, models[o], h.pose, box=box, features=opt.features, renderer=renderer,
+                         init_uncertainty=(30.0, 0.3, 0.3))
+            if est.ok and (best is None or est.score > best.score):
+                best, best_h = est, h
+        if best is None:
+            continue
+        best.coarse_pose = best_h.pose
+        best.extra.update(extra, exemplar=best_h.exemplar, roll_deg=best_h.roll_deg)
+        found.append(best)
+    kept = _suppress(found, models, camera, renderer, opt)
+    kept = [e for e in kept if e.score >= opt.min_score]
+    _depth_order(kept, models, camera, renderer)
+    elapsed = time.perf_counter() - t0
+    for e in kept:
+        e.time_s = elapsed / max(len(kept), 1)
+    return kept
+
+
+def _suppress(found: list[Estimate], models, camera: Camera, renderer: Renderer, opt: PipelineOptions) -> list[Estimate]:
+    """Greedy non-maximum suppression by score over rendered silhouettes (any objects)."""
+    kept: list[Estimate] = []
+    sils: list[np.ndarray] = []
+    for e in sorted(found, key=lambda e: -e.score):
+        sil = renderer.render_mask(camera, models[e.obj_id], e.pose) > 0
+        if not sil.any():
+            continue
+        if all(mask_iou(sil, s) < opt.nms_iou for s in sils):
+            kept.append(e)
+            sils.append(sil)
+    return kept
+
+
+def _depth_order(ests: list[Estimate], models, camera: Camera, renderer: Renderer) -> None:
+    """Each estimate's visible mask and box, the share of it hidden and who is in front of whom."""
+    if not ests:
+        return
+    res = renderer.render(camera, [(models[e.obj_id], e.pose) for e in ests])
+    alone = [renderer.render_mask(camera, models[e.obj_id], e.pose) > 0 for e in ests]
+    for i, e in enumerate(ests):
+        vis = res.mask == i + 1
+        hidden = alone[i] & ~vis
+        e.extra["mask"] = vis
+        e.extra["hidden_fraction"] = float(hidden.sum() / max(alone[i].sum(), 1))
+        e.extra["behind"] = sorted({int(j) - 1 for j in np.unique(res.mask[hidden]) if j > 0 and j - 1 != i})
+        e.box = mask_box(vis) or mask_box(alone[i])
+    for i, e in enumerate(ests):
+        e.extra["in_front_of"] = [j for j, f in enumerate(ests) if i in f.extra["behind"]]
+
+
+# ---------------------------------------------------------------- files in, files out
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm")
+
+
+def list_images(paths: Sequence[str | Path]) -> list[Path]:
+    """Image files named by ``paths``: files as given, folders by their image files (sorted)."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
+            if not found:
+                raise FineposeError(f"{p}: a folder with no images ({', '.join(IMAGE_SUFFIXES)})")
+            out += found
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise FineposeError(f"{p}: no such image file or folder")
+    if not out:
+        raise FineposeError("no images given")
+    return out
+
+
+def _check_image_file(path: Path, camera: Camera) -> None:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+    except (UnidentifiedImageError, OSError) as exc:
+        raise FineposeError(f"{path}: not an image format that can be read ({type(exc).__name__})") from None
+    if (w, h) != (camera.width, camera.height):
+        raise FineposeError(f"{path}: image is {w}x{h} but the camera is {camera.width}x{camera.height}")
+
+
+@dataclass
+class ImageResult:
+    image: Path
+    out_dir: Path
+    estimates: list[Estimate]
+    time_s: float
+
+
+def estimate_images(
+    images: Sequence[Path],
+    camera: Camera,
+    library: Library,
+    models: Mapping[int, ObjectModel],
+    out: Path,
+    options: PipelineOptions | None = None,
+    on_image: Callable[[ImageResult], None] | None = None,
+) -> list[ImageResult]:
+    """:func:`find_objects` on every image file; per image ``OUT/<stem>/poses.json`` and
+    ``overlay.png``, and ``OUT/results.csv`` (BOP format, ``scene_id`` 0, ``im_id`` the image's
+    index) for all. Every file is written atomically; an unreadable image or one of the wrong size
+    stops the run before any work on it, with the file named."""
+    from finepose.data.bop import BopResult, write_results_csv
+    from finepose.data.io import read_image, write_image
+    from finepose.data.poses import estimates_record, write_poses_json
+    from finepose.render.overlay import draw_overlay
+
+    out = Path(out)
+    for path in images:  # every image readable and of the camera's size before any work
+        _check_image_file(path, camera)
+    renderer = default_renderer()
+    stems: dict[str, int] = {}
+    results: list[ImageResult] = []
+    rows: list = []
+    for k, path in enumerate(images):
+        image = read_image(path, camera)
+        t0 = time.perf_counter()
+        ests = find_objects(image, camera, library, models, options, renderer=renderer)
+        dt = time.perf_counter() - t0
+        stem = path.stem
+        stems[stem] = stems.get(stem, 0) + 1
+        if stems[stem] > 1:
+            stem = f"{stem}_{stems[stem]}"
+        d = out / stem
+        d.mkdir(parents=True, exist_ok=True)
+        write_poses_json(d / "poses.json", estimates_record(str(path), camera, ests, library.names, dt))
+        write_image(d / "overlay.png", draw_overlay(renderer, camera, image, [(models[e.obj_id], e.pose) for e in ests]))
+        rows += [BopResult(0, k, e.obj_id, float(e.score), e.pose, dt) for e in ests]
+        res = ImageResult(path, d, ests, dt)
+        results.append(res)
+        if on_image is not None:
+            on_image(res)
+    write_results_csv(out / "results.csv", rows)
+    return results

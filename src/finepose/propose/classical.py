@@ -1,0 +1,312 @@
+"""Classical region proposals (thesis §3.2.1, SPEC §4): SLIC superpixels described by colour,
+texture and shape cues; per object, the log-likelihood ratio of its colour GMM (from the library's
+rendered views) against a background GMM fitted to the image itself; windows at the sizes the
+object can have in this camera that stand out in that ratio; and in each window GrabCut (GMM
+unaries, contrast-sensitive Potts pairwise term, graph cut, iterated) for the region's mask.
+
+Needs no network and no training images; it works where the objects' colours set them apart from
+their surroundings (measured in the README: well on synthetic scenes, weakly on LM-O's clutter of
+similarly coloured objects).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from finepose.coarse.library import Library, gmm_log_likelihood, lab_colors
+from finepose.errors import FineposeError
+from finepose.geometry.camera import Camera
+from finepose.propose.proposal import Proposal, mask_box, mask_iou
+
+LLR_CLIP = 8.0
+
+
+@dataclass
+class Superpixels:
+    """SLIC superpixels of an image and their cues.
+
+    ``labels`` (H, W) int32 in 0..n-1; per superpixel ``lab_mean`` and ``lab_std`` (n, 3) Lab
+    colour, ``texture`` (n,) mean gradient magnitude (grey levels per px), ``area_px`` (n,),
+    ``centroid`` (n, 2) x, y in px and ``compactness`` (n,) area over bounding-box area."""
+
+    labels: np.ndarray
+    lab_mean: np.ndarray
+    lab_std: np.ndarray
+    texture: np.ndarray
+    area_px: np.ndarray
+    centroid: np.ndarray
+    compactness: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.area_px)
+
+    @property
+    def features(self) -> np.ndarray:
+        """(n, 8): Lab mean, Lab std, texture, compactness."""
+        return np.column_stack([self.lab_mean, self.lab_std, self.texture, self.compactness])
+
+    def paint(self, values: np.ndarray) -> np.ndarray:
+        """A per-superpixel value (n,) spread over its pixels: (H, W) float32."""
+        return np.asarray(values, np.float32)[self.labels]
+
+
+def slic_superpixels(image: np.ndarray, region_px: int = 16, ruler: float = 10.0, iterations: int = 5) -> Superpixels:
+    """SLICO superpixels of an RGB image (H, W, 3) uint8 of about ``region_px`` square, with cues."""
+    import cv2
+
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise FineposeError(f"image: expected (H, W, 3) RGB, got shape {image.shape}")
+    lab_img = cv2.cvtColor(image, cv2.COLOR_RGB2LAB)
+    slic = cv2.ximgproc.createSuperpixelSLIC(lab_img, cv2.ximgproc.SLICO, int(region_px), float(ruler))
+    slic.iterate(int(iterations))
+    slic.enforceLabelConnectivity(max(4, region_px * region_px // 8))
+    labels = slic.getLabels().astype(np.int32)
+    # Labels may have gaps after the connectivity step: make them 0..n-1.
+    _, labels = np.unique(labels, return_inverse=True)
+    labels = labels.reshape(image.shape[:2]).astype(np.int32)
+    n = int(labels.max()) + 1
+    flat = labels.ravel()
+    area = np.bincount(flat, minlength=n).astype(np.float64)
+    lab = lab_img.reshape(-1, 3).astype(np.float64)
+    mean = np.stack([np.bincount(flat, lab[:, c], n) for c in range(3)], 1) / area[:, None]
+    sq = np.stack([np.bincount(flat, lab[:, c] ** 2, n) for c in range(3)], 1) / area[:, None]
+    std = np.sqrt(np.maximum(sq - mean ** 2, 0.0))
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    grad = np.hypot(cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+    texture = np.bincount(flat, grad.ravel().astype(np.float64), n) / area
+    H, W = labels.shape
+    ys, xs = np.divmod(np.arange(H * W), W)
+    cx = np.bincount(flat, xs + 0.5, n) / area
+    cy = np.bincount(flat, ys + 0.5, n) / area
+    bx0 = np.full(n, W, np.int64)
+    by0 = np.full(n, H, np.int64)
+    bx1 = np.zeros(n, np.int64)
+    by1 = np.zeros(n, np.int64)
+    np.minimum.at(bx0, flat, xs)
+    np.minimum.at(by0, flat, ys)
+    np.maximum.at(bx1, flat, xs)
+    np.maximum.at(by1, flat, ys)
+    compact = area / ((bx1 - bx0 + 1) * (by1 - by0 + 1))
+    return Superpixels(labels, mean, std, texture, area, np.column_stack([cx, cy]), compact)
+
+
+def image_background_gmm(sp: Superpixels, n_components: int = 8, seed: int = 0) -> dict[str, np.ndarray]:
+    """A colour GMM (Lab) of the whole image's superpixels, weighted by area: since the objects
+    cover a small part of it, it is a background model adapted to this image's scene and light."""
+    from sklearn.mixture import GaussianMixture
+
+    # Area weighting by repetition (scikit-learn's GMM takes no sample weights).
+    reps = np.maximum(1, np.round(sp.area_px / max(np.median(sp.area_px), 1.0))).astype(int)
+    X = np.repeat(sp.lab_mean, reps, axis=0)
+    k = int(min(n_components, max(1, len(sp) // 10)))
+    g = GaussianMixture(k, covariance_type="full", reg_covar=4.0, random_state=seed, max_iter=100).fit(X)
+    return {"weights": g.weights_, "means": g.means_, "covariances": g.covariances_}
+
+
+def object_unaries(sp: Superpixels, library: Library, obj_ids: Sequence[int], background: Mapping[str, np.ndarray],
+                   light_tolerance: float = 15.0, chroma_tolerance: float = 6.0) -> np.ndarray:
+    """Per object and superpixel the colour log-likelihood ratio, object GMM over ``background``
+    GMM, clipped to +-8: (len(obj_ids), n). The object models' lightness is widened by
+    ``light_tolerance`` and their chroma (a, b) by ``chroma_tolerance`` (Lab units, one standard
+    deviation): the library's colours come from renders whose light and camera are not the scene's
+    (measured on LM-O: superpixel AUC object vs rest 0.69 without, 0.80 with 15 / 6). Objects without colours get 0 (no colour evidence)."""
+    bg = gmm_log_likelihood(background, sp.lab_mean)
+    out = np.zeros((len(obj_ids), len(sp)))
+    for i, o in enumerate(obj_ids):
+        g = library.colors.get(int(o))
+        if g is None:
+            continue
+        cov = np.array(g["covariances"], np.float64).copy()
+        cov[:, 0, 0] += light_tolerance ** 2
+        cov[:, 1, 1] += chroma_tolerance ** 2
+        cov[:, 2, 2] += chroma_tolerance ** 2
+        ll = gmm_log_likelihood({"weights": g["weights"], "means": g["means"], "covariances": cov}, sp.lab_mean)
+        out[i] = np.clip(ll - bg, -LLR_CLIP, LLR_CLIP)
+    return out
+
+
+def object_sides_px(camera: Camera, diameter_mm: float, depth_range_mm: tuple[float, float], n_scales: int = 5) -> list[int]:
+    """Window sides (px) an object of ``diameter_mm`` can span at depths in ``depth_range_mm``: from
+    0.55 f d / z_max (a thin object seen end-on, far) to f d / z_min, geometrically spaced."""
+    f = 0.5 * (camera.fx + camera.fy)
+    lo = 0.55 * f * diameter_mm / depth_range_mm[1]
+    hi = f * diameter_mm / depth_range_mm[0]
+    hi = min(hi, 0.9 * min(camera.width, camera.height))
+    lo = max(12.0, min(lo, hi))
+    return sorted({int(round(s)) for s in np.geomspace(lo, hi, n_scales)})
+
+
+def _box_sums(integral: np.ndarray, x0, y0, x1, y1) -> np.ndarray:
+    return integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
+
+
+def candidate_windows(llr: np.ndarray, sides_px: Sequence[int], top_n: int = 2, stride_px: int = 4,
+                      nms_iou: float = 0.3) -> list[tuple[tuple[float, float, float, float], float]]:
+    """Square windows of the given sides that contain much of the object and little of what
+    surrounds it: ``(box, score)``, best first, after non-maximum suppression at ``nms_iou``.
+
+    With ``q = tanh(llr / 2)`` (in -1..1) per pixel of the log-likelihood ratio map ``llr`` (H, W),
+    the score is (sum of q inside - sum of q in a ring a quarter side wide) / side: it grows with a
+    window as long as the window gains object pixels, and the ring keeps it from straddling a larger
+    region of the object's colour. (Measured against the mean-contrast score, on LM-O real and
+    synthetic images: the best of 3 windows reaches box IoU >= 0.3 with the true box for 56% / 86% of
+    objects instead of 32% / 79%.)"""
+    import cv2
+
+    from finepose.evaluate.metrics import box_iou
+
+    H, W = llr.shape
+    I = cv2.integral(np.tanh(llr.astype(np.float64) / 2.0))
+    found: list[tuple[tuple[float, float, float, float], float]] = []
+    for s in sides_px:
+        s = int(min(s, W, H))
+        r = max(2, s // 4)
+        X0, Y0 = np.meshgrid(np.arange(0, W - s + 1, stride_px), np.arange(0, H - s + 1, stride_px))
+        X1, Y1 = X0 + s, Y0 + s
+        inside = _box_sums(I, X0, Y0, X1, Y1)
+        ring = _box_sums(I, np.maximum(X0 - r, 0), np.maximum(Y0 - r, 0), np.minimum(X1 + r, W), np.minimum(Y1 + r, H)) - inside
+        score = (inside - ring) / s
+        for k in np.argsort(-score.ravel())[: 4 * top_n + 8]:
+            iy, ix = np.unravel_index(k, score.shape)
+            found.append(((float(X0[iy, ix]), float(Y0[iy, ix]), float(s), float(s)), float(score[iy, ix])))
+    found.sort(key=lambda f: -f[1])
+    kept: list[tuple[tuple[float, float, float, float], float]] = []
+    for box, sc in found:
+        if all(box_iou(box, k[0]) < nms_iou for k in kept):
+            kept.append((box, sc))
+        if len(kept) >= top_n:
+            break
+    return kept
+
+
+def grabcut_region(image: np.ndarray, box: Sequence[float], prior: np.ndarray, iterations: int = 2,
+                   max_side_px: int = 120) -> np.ndarray:
+    """The object's mask (H, W) bool inside ``box`` (x, y, w, h) by GrabCut: outside the box (with a
+    margin) is background, inside the pixels with a positive ``prior`` (H, W; e.g. a colour
+    log-likelihood ratio) start as probable object and the rest as probable background; GrabCut then
+    learns its own colour GMMs and cuts with its contrast-sensitive Potts term."""
+    import cv2
+
+    H, W = image.shape[:2]
+    x, y, w, h = (float(v) for v in box)
+    m = 0.15 * max(w, h) + 4
+    x0, y0 = int(max(x - m, 0)), int(max(y - m, 0))
+    x1, y1 = int(min(x + w + m, W)), int(min(y + h + m, H))
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return np.zeros((H, W), bool)
+    s = min(1.0, max_side_px / max(x1 - x0, y1 - y0))
+    dsize = (max(1, round((x1 - x0) * s)), max(1, round((y1 - y0) * s)))
+    small = cv2.resize(image[y0:y1, x0:x1], dsize, interpolation=cv2.INTER_AREA)
+    pr = cv2.resize(prior[y0:y1, x0:x1].astype(np.float32), dsize, interpolation=cv2.INTER_LINEAR)
+    inbox = np.zeros(small.shape[:2], bool)
+    bx0, by0 = int((x - x0) * s), int((y - y0) * s)
+    inbox[max(by0, 0):int((y + h - y0) * s) + 1, max(bx0, 0):int((x + w - x0) * s) + 1] = True
+    lab = np.full(small.shape[:2], cv2.GC_BGD, np.uint8)
+    lab[inbox] = cv2.GC_PR_BGD
+    lab[inbox & (pr > 0)] = cv2.GC_PR_FGD
+    if not np.any(lab == cv2.GC_PR_FGD):
+        return np.zeros((H, W), bool)
+    if not np.any(lab == cv2.GC_BGD):
+        lab[0, :] = cv2.GC_BGD
+    cv2.setRNGSeed(0)  # GrabCut's k-means draws from OpenCV's process-wide RNG
+    try:
+        cv2.grabCut(np.ascontiguousarray(small), lab, None, np.zeros((1, 65)), np.zeros((1, 65)), int(iterations),
+                    cv2.GC_INIT_WITH_MASK)
+    except cv2.error:
+        pass  # degenerate colour statistics: keep the seeds
+    fg = np.isin(lab, (cv2.GC_FGD, cv2.GC_PR_FGD)).astype(np.uint8)
+    fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    out = np.zeros((H, W), bool)
+    out[y0:y1, x0:x1] = cv2.resize(fg, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR) > 0
+    return _main_component(out, (x + w / 2.0, y + h / 2.0))
+
+
+def _main_component(mask: np.ndarray, centre_xy: tuple[float, float]) -> np.ndarray:
+    """The connected component of ``mask`` nearest ``centre_xy`` (by area over distance), with any
+    other component at least half its size (an occluder may cut an object in two)."""
+    import cv2
+
+    n, lab, stats, cents = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 2:
+        return mask
+    area = stats[1:, cv2.CC_STAT_AREA].astype(float)
+    d = np.hypot(cents[1:, 0] - centre_xy[0], cents[1:, 1] - centre_xy[1])
+    best = int(np.argmax(area / (1.0 + d / np.sqrt(area.max()))))
+    keep = [1 + i for i in range(n - 1) if i == best or area[i] >= 0.5 * area[best]]
+    return np.isin(lab, keep)
+
+
+def propose_regions(
+    image: np.ndarray,
+    camera: Camera,
+    library: Library,
+    diameters_mm: Mapping[int, float],
+    obj_ids: Sequence[int] | None = None,
+    depth_range_mm: tuple[float, float] = (300.0, 2000.0),
+    per_object: int = 2,
+    region_px: int | None = None,
+    min_area_px: int = 150,
+    merge_iou: float = 0.6,
+    grabcut: bool = False,
+    seed: int = 0,
+) -> list[Proposal]:
+    """Instance proposals for the library's objects in ``image`` (H, W, 3) RGB uint8.
+
+    Per object (``obj_ids``, default every object of the library with colours): the ``per_object``
+    best windows of :func:`candidate_windows` over the superpixel colour log-likelihood ratio, at
+    the sizes ``diameters_mm`` allows in ``camera`` for depths ``depth_range_mm``. A window's mask
+    is its superpixels of positive ratio (the connected part at its centre) or, with ``grabcut``,
+    :func:`grabcut_region`'s cut. (Measured, best 3 windows per object: share of objects with a
+    proposal of box IoU >= 0.5, LM-O real 47% with superpixel masks, 20% with GrabCut; synthetic
+    79% / 81%. The pose stage cuts the object out again, seeded by its pose, so the default is
+    the superpixel mask.) Proposals of different objects covering the same pixels (mask IoU >=
+    ``merge_iou``) are merged into one with both as candidates. Returns proposals best first; every
+    candidate list is sorted by the mean log-likelihood ratio inside the mask.
+    """
+    camera.check_image(image, "image")
+    ids = [int(o) for o in (obj_ids if obj_ids is not None else library.object_ids)]
+    missing = [o for o in ids if o not in diameters_mm]
+    if missing:
+        raise FineposeError(f"no diameter for object ids {missing}")
+    colored = [o for o in ids if o in library.colors]
+    if not colored:
+        return []
+    H, W = image.shape[:2]
+    sp = slic_superpixels(image, region_px or max(8, int(round(min(H, W) / 30))))
+    bg = image_background_gmm(sp, seed=seed)
+    U = object_unaries(sp, library, colored, bg)
+    raw: list[Proposal] = []
+    for i, o in enumerate(colored):
+        llr_map = sp.paint(U[i])
+        sides = object_sides_px(camera, float(diameters_mm[o]), depth_range_mm, n_scales=7)
+        for box, score in candidate_windows(llr_map, sides, top_n=per_object):
+            if grabcut:
+                mask = grabcut_region(image, box, llr_map)
+            else:
+                x, y, w, h = (int(v) for v in box)
+                mask = np.zeros(llr_map.shape, bool)
+                mask[y:y + h, x:x + w] = llr_map[y:y + h, x:x + w] > 0
+                mask = _main_component(mask, (x + w / 2.0, y + h / 2.0))
+            if mask.sum() < min_area_px:
+                continue
+            raw.append(Proposal(mask, mask_box(mask), score, [(o, float(llr_map[mask].mean()))]))
+    raw.sort(key=lambda p: -p.score)
+    merged: list[Proposal] = []
+    for p in raw:
+        for q in merged:
+            if mask_iou(p.mask, q.mask) >= merge_iou:
+                if p.obj_ids[0] not in q.obj_ids:
+                    q.candidates.append(p.candidates[0])
+                break
+        else:
+            merged.append(p)
+    labels = sp.labels
+    for q in merged:
+        # Re-rank the candidates on the final mask's pixels.
+        inside = np.bincount(labels[q.mask], minlength=len(sp)).astype(float)
+        inside /= inside.sum()
+        q.candidates = sorted(((o, float(U[colored.index(o)] @ inside)) for o in q.obj_ids), key=lambda c: -c[1])
+    return merged

@@ -1,0 +1,101 @@
+import numpy as np
+import pytest
+
+from finepose import FineposeError
+from finepose.coarse import build_library
+from finepose.geometry import Camera, Viewpoint, viewpoint_to_pose
+from finepose.propose import mask_box, mask_iou, propose_regions, slic_superpixels
+from finepose.propose.classical import candidate_windows, grabcut_region, object_sides_px
+
+
+def _noise_background(seed: int, shape=(480, 640)) -> np.ndarray:
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur(rng.uniform(40, 215, shape + (3,)).astype(np.float32), (0, 0), 3).astype(np.uint8)
+
+
+def test_slic_superpixels_cover_the_image():
+    img = _noise_background(0)
+    img[100:200, 300:420] = (250, 20, 20)
+    sp = slic_superpixels(img, region_px=16)
+    assert sp.labels.shape == img.shape[:2] and sp.labels.min() == 0 and sp.labels.max() == len(sp) - 1
+    assert 0.5 * 640 * 480 / 256 < len(sp) < 2 * 640 * 480 / 256
+    assert sp.area_px.sum() == 640 * 480
+    # Superpixels inside the red square are red and flat.
+    inner = np.unique(sp.labels[135:165, 340:380])
+    assert np.all(sp.lab_mean[inner, 1] > 170) and np.all(sp.lab_std[inner] < 3)
+    assert sp.features.shape == (len(sp), 8)
+
+
+def test_candidate_windows_find_a_square_region():
+    llr = np.full((240, 320), -4.0)
+    llr[60:140, 150:230] = 4.0  # an 80 px object
+    wins = candidate_windows(llr, [20, 40, 80, 160], top_n=2)
+    box, score = wins[0]
+    assert box[2] == 80 and abs(box[0] - 150) <= 4 and abs(box[1] - 60) <= 4
+    assert score > wins[1][1]
+
+
+def test_object_sides_follow_the_camera():
+    cam = Camera.from_intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480)
+    sides = object_sides_px(cam, 100.0, (300.0, 2000.0))
+    assert sides[0] == round(0.55 * 600 * 100 / 2000) and sides[-1] == 200
+    assert sides == sorted(sides)
+
+
+def test_mask_helpers():
+    a = np.zeros((10, 10), bool)
+    a[2:5, 3:7] = True
+    assert mask_box(a) == (3.0, 2.0, 4.0, 3.0)
+    assert mask_box(np.zeros((4, 4), bool)) is None
+    b = np.zeros_like(a)
+    b[2:5, 5:9] = True
+    assert mask_iou(a, b) == pytest.approx(6 / 18)
+
+
+@pytest.fixture(scope="module")
+def scene(lmo_models, renderer):
+    """Objects 9 (duck) and 1 (ape) rendered on a noise background, with their truths."""
+    cam = Camera.from_intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480)
+    truths = {
+        9: viewpoint_to_pose(Viewpoint(60.0, 30.0, 0.0, 650.0), ray=cam.pixel_rays([[200.0, 250.0]])[0]),
+        1: viewpoint_to_pose(Viewpoint(200.0, 20.0, 0.0, 600.0), ray=cam.pixel_rays([[450.0, 220.0]])[0]),
+    }
+    objs = [(lmo_models[k], p) for k, p in truths.items()]
+    res = renderer.render(cam, objs, rgb=True, ambient=0.45)
+    image = np.where((res.mask > 0)[..., None], res.rgb, _noise_background(1))
+    masks = {k: res.mask == i + 1 for i, k in enumerate(truths)}
+    return image, cam, truths, masks
+
+
+@pytest.fixture(scope="module")
+def duck_ape_library(lmo_models, renderer):
+    return build_library({k: lmo_models[k] for k in (1, 9)}, renderer, views="ico2")
+
+
+def test_proposals_on_a_rendered_scene(scene, duck_ape_library, lmo_models):
+    image, cam, truths, masks = scene
+    diam = {k: lmo_models[k].diameter_mm for k in (1, 9)}
+    props = propose_regions(image, cam, duck_ape_library, diam)
+    assert props and all(p.mask.shape == image.shape[:2] for p in props)
+    for k, m in masks.items():
+        best = max(props, key=lambda p: mask_iou(p.mask, m))
+        assert mask_iou(best.mask, m) > 0.5, k
+        assert best.obj_ids[0] == k
+    # Deterministic.
+    again = propose_regions(image, cam, duck_ape_library, diam)
+    assert [p.box for p in again] == [p.box for p in props]
+    with pytest.raises(FineposeError, match="diameter"):
+        propose_regions(image, cam, duck_ape_library, {1: 100.0})
+
+
+def test_grabcut_region_cuts_the_object(scene):
+    image, cam, truths, masks = scene
+    m = masks[9]
+    ys, xs = np.nonzero(m)
+    box = (xs.min() - 5.0, ys.min() - 5.0, np.ptp(xs) + 11.0, np.ptp(ys) + 11.0)
+    prior = np.where(m, 1.0, -1.0)
+    prior[ys.min():ys.min() + 10] = 1.0  # a wrong stripe in the prior: GrabCut's colour models fix it
+    cut = grabcut_region(image, box, prior)
+    assert mask_iou(cut, m) > 0.85
