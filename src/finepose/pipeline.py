@@ -27,37 +27,29 @@ class PipelineOptions:
     Attributes:
         per_object: proposals per library object (windows of its colour evidence).
         candidates: candidate objects tried per proposal.
-        top_k: coarse hypotheses (exemplar, roll) refined per (proposal, object).
+        top_k: coarse hypotheses (exemplar, roll) per (proposal, object), ordered by the IoU of
+            their rendered silhouette with the proposal's mask, all starts of its refinement.
         max_refine: at most this many (proposal, object) pairs are refined per image, the
             strongest proposals first (bounds the time per image).
+        max_iterations: LM-ICP iterations per refinement.
         features: fine-alignment correspondence source (see :func:`finepose.fine.refine`).
         refine: False gives the nearest-exemplar baseline: the best hypothesis's pose, unrefined.
         min_score: estimates scoring below are dropped (0..1, the fit score of the refinement).
         nms_iou: an estimate whose rendered silhouette overlaps a better one's by this IoU or more
             is dropped: two objects do not fill the same pixels.
         depth_range_mm: depths the objects may be at (sets the proposal window sizes).
-        box_pad_frac: the proposal box is widened by this share of its side on every side before
-            fine alignment (a proposal often misses a stretch of the object).
     """
 
     per_object: int = 3
     candidates: int = 2
-    top_k: int = 2
-    max_refine: int = 10
+    top_k: int = 3
+    max_refine: int = 8
+    max_iterations: int = 15
     features: str = "none"
     refine: bool = True
     min_score: float = 0.0
     nms_iou: float = 0.3
     depth_range_mm: tuple[float, float] = (300.0, 2000.0)
-    box_pad_frac: float = 0.15
-
-
-def _padded_box(box: Sequence[float], frac: float, camera: Camera) -> tuple[float, float, float, float]:
-    x, y, w, h = (float(v) for v in box)
-    p = frac * max(w, h)
-    x0, y0 = max(x - p, 0.0), max(y - p, 0.0)
-    x1, y1 = min(x + w + p, float(camera.width)), min(y + h + p, float(camera.height))
-    return (x0, y0, x1 - x0, y1 - y0)
 
 
 def find_objects(
@@ -79,11 +71,20 @@ def find_objects(
     its silhouette that objects in front hide), ``in_front_of`` / ``behind`` (indices into the
     returned list), ``proposal_score``, ``exemplar``, ``roll_deg``.
     """
-    from finepose.coarse.identify import coarse_hypotheses
-    from finepose.fine.refine import refine
-    from finepose.propose.classical import propose_regions
+    from threadpoolctl import threadpool_limits
 
     opt = options or PipelineOptions()
+    # The work is many small matrices: one BLAS/OpenMP thread is faster than many (measured: the
+    # image's background GMM fits in 0.13 s instead of 1.75 s).
+    with threadpool_limits(1):
+        return _find_objects(image, camera, library, models, opt, proposals, renderer)
+
+
+def _find_objects(image, camera, library, models, opt: PipelineOptions, proposals, renderer) -> list[Estimate]:
+    from finepose.coarse.identify import coarse_hypotheses
+    from finepose.fine.refine import refine, silhouette_iou
+    from finepose.propose.classical import propose_regions
+
     camera.check_image(image, "image")
     renderer = renderer or default_renderer()
     lib_ids = [o for o in library.object_ids if o in models]
@@ -105,18 +106,22 @@ def find_objects(
             h = hyps[0]
             found.append(Estimate(o, h.pose, score=p.score, coarse_pose=h.pose, box=p.box, extra=extra))
             continue
-        box = _padded_box(p.box, opt.box_pad_frac, camera)
-        best = None
-        for h in hyps:
-            est = refine(image, camera, models[o], h.pose, box=box, features=opt.features, renderer=renderer,
-                         init_uncertainty=(30.0, 0.3, 0.3))
-            if est.ok and (best is None or est.score > best.score):
-                best, best_h = est, h
-        if best is None:
+        proxy = models[o].proxy()
+        screened = sorted(hyps, key=lambda h: -silhouette_iou(renderer, camera, proxy, h.pose, p.mask))
+        # No box: refine's box term wants the object's exact box, which a proposal's is not
+        # (measured on synthetic scenes: with the proposal box widened by 15%, 29% of good coarse
+        # poses ended within 6 deg; without a box, all of them). Every hypothesis is a start of one
+        # refinement (aligned briefly, the best fit finished): measured, 43% of targets within 6 deg
+        # against 29% refining the best-screened hypothesis alone.
+        est = refine(image, camera, models[o], screened[0].pose, features=opt.features, renderer=renderer,
+                     init_uncertainty=(30.0, 0.3, 0.3), max_iterations=opt.max_iterations, segment_max_side_px=160,
+                     other_starts=[h.pose for h in screened[1:]])
+        if not est.ok:
             continue
-        best.coarse_pose = best_h.pose
-        best.extra.update(extra, exemplar=best_h.exemplar, roll_deg=best_h.roll_deg)
-        found.append(best)
+        won = screened[est.extra.get("start", 0)] if est.extra.get("start", 0) < len(screened) else screened[0]
+        est.coarse_pose = won.pose
+        est.extra.update(extra, exemplar=won.exemplar, roll_deg=won.roll_deg)
+        found.append(est)
     kept = _suppress(found, models, camera, renderer, opt)
     kept = [e for e in kept if e.score >= opt.min_score]
     _depth_order(kept, models, camera, renderer)

@@ -93,6 +93,7 @@ def coarse_hypotheses(
     silhouette_weight: float = 0.0,
     iou_weight: float = 1.5,
     appearance_weight: float = 1.0,
+    min_separation_deg: float = 20.0,
 ) -> list[Hypothesis]:
     """Score the region ``box`` of ``image`` against the exemplars (of ``obj_ids``, default all) at
     every roll (``rolls_deg``, default :func:`library_rolls`), best first. A roll is tried by turning
@@ -102,7 +103,9 @@ def coarse_hypotheses(
     whitened-HOG LDA score of the grey crop and, with the object's ``mask`` (then the crop is cut out
     on black, as the exemplars are rendered), ``silhouette_weight`` x the cosine similarity of the
     mask's HOG with the exemplar silhouettes' and ``iou_weight`` x the IoU of the mask with the
-    exemplar silhouettes (32 px square crops). (Defaults measured on LM-O, box tier with the
+    exemplar silhouettes (32 px square crops). Hypotheses of one object whose rotations lie within
+    ``min_separation_deg`` of a better one are left out, so that the few returned cover
+    different explanations rather than neighbouring views of one. (Defaults measured on LM-O, box tier with the
     GrabCut mask of :func:`segment_in_box`: a hypothesis within 30 deg among the best 3 for 59% of
     targets, against 48% with appearance and silhouette HOG alone.)"""
     import cv2
@@ -134,8 +137,9 @@ def coarse_hypotheses(
         M = cv2.getRotationMatrix2D(centre, float(roll), 1.0)
         app.append(W @ hog_features(cv2.warpAffine(crop, M, (library.crop_px, library.crop_px), flags=cv2.INTER_LINEAR)) + b)
         if mask is not None:
-            st = hog_features(cv2.warpAffine(sil_crop, M, (library.crop_px, library.crop_px), flags=cv2.INTER_LINEAR))
-            sil.append(S @ (st / max(np.linalg.norm(st), 1e-9)))
+            if silhouette_weight:
+                st = hog_features(cv2.warpAffine(sil_crop, M, (library.crop_px, library.crop_px), flags=cv2.INTER_LINEAR))
+                sil.append(S @ (st / max(np.linalg.norm(st), 1e-9)))
             Ms = cv2.getRotationMatrix2D(centre_s, float(roll), 1.0)
             q = (cv2.warpAffine(sil_small, Ms, (SIL_PX, SIL_PX), flags=cv2.INTER_LINEAR) > 127).reshape(-1).astype(np.float32)
             inter = X @ q
@@ -146,9 +150,16 @@ def coarse_hypotheses(
             scores = scores + silhouette_weight * _zscore(np.stack(sil))
         if iou_weight:
             scores = scores + iou_weight * _zscore(np.stack(iou))
-    out = []
-    for k in np.argsort(-scores.ravel())[:top_k]:
+    out: list[Hypothesis] = []
+    cos_sep = np.cos(np.radians(min_separation_deg))
+    for k in np.argsort(-scores.ravel())[: max(50 * top_k, 200)]:
         ri, j = np.unravel_index(k, scores.shape)
         e, roll = int(idx[j]), rolls[ri]
-        out.append(Hypothesis(int(library.obj_ids[e]), e, roll, float(scores[ri, j]), exemplar_pose(library, e, roll, camera, box)))
+        h = Hypothesis(int(library.obj_ids[e]), e, roll, float(scores[ri, j]), exemplar_pose(library, e, roll, camera, box))
+        # cos of the angle between rotations A and B is (trace(A B^T) - 1) / 2.
+        if any(o.obj_id == h.obj_id and (np.trace(o.pose.R @ h.pose.R.T) - 1) / 2 > cos_sep for o in out):
+            continue
+        out.append(h)
+        if len(out) >= top_k:
+            break
     return out

@@ -112,6 +112,8 @@ def refine(
     interior_edges: bool = False,
     photometric: bool = True,
     box_term: bool = True,
+    segment_max_side_px: int = 220,
+    other_starts: Sequence[Pose] = (),
 ) -> Estimate:
     """Recover the exact pose of ``model`` in ``image`` from ``init_pose`` by aligning its silhouette
     contour with the object's contour (shape features, PROSAC, LM-ICP).
@@ -168,7 +170,7 @@ def refine(
             camera.check_image(mask, "mask")
             obs = np.asarray(mask, bool)
         else:
-            obs = segment_object(image, camera, model, init_pose, renderer, box)
+            obs = segment_object(image, camera, model, init_pose, renderer, box, max_side_px=segment_max_side_px)
         ev = gather_evidence(obs, box, n_points)
     except FineposeError as exc:
         return failed(str(exc))
@@ -187,16 +189,16 @@ def refine(
     rounds = 1 if mask is not None else max(1, segment_rounds)
     best_pose, best_fit, best_score = init_pose, None, -1.0
     total_iters = 0
-    starts = _hypotheses(init_pose, model, spread_deg) if hypotheses else [init_pose]
+    starts = (_hypotheses(init_pose, model, spread_deg) if hypotheses else [init_pose]) + list(other_starts)
     for rnd in range(rounds):
         if rnd > 0:
             try:  # re-segment with the refined silhouette as the prior
-                ev = gather_evidence(segment_object(image, camera, model, best_pose, renderer, box), box, n_points)
+                ev = gather_evidence(segment_object(image, camera, model, best_pose, renderer, box, max_side_px=segment_max_side_px), box, n_points)
             except FineposeError:
                 break
             starts = [best_pose]
         dense = ImageEvidence.from_contour(ev.dense)
-        screened: list[tuple[float, Pose, IcpResult]] = []
+        screened: list[tuple[float, int, IcpResult]] = []
         for k, start in enumerate(starts):
             try:
                 anchors, counts = (None, {}) if features == "none" else feature_anchors(renderer, camera, model, start, ev, features, n_points)
@@ -210,11 +212,13 @@ def refine(
                          edges=edges if interior_edges else None, photo=photo,
                          box=box if (box_term and mask is None) else None)
             total_iters += fit.iterations
-            screened.append((fit_score(renderer, camera, model, fit.pose, ev.mask, edges)[0], start, fit))
+            screened.append((fit_score(renderer, camera, model, fit.pose, ev.mask, edges)[0], k, fit))
         if not screened:
             return failed("the model contour could not be matched to the image (it projects outside the view)")
         screened.sort(key=lambda x: -x[0])
-        score, start, fit = screened[0]
+        score, k_best, fit = screened[0]
+        if rnd == 0:
+            info["start"] = k_best
         if len(starts) > 1:  # finish the best screened start
             fit = lm_icp(renderer, camera, model, fit.pose, dense, n_points=n_points, max_iterations=max_iterations, prior_sigma=prior,
                          edges=edges if interior_edges else None, photo=photo,

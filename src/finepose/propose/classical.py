@@ -224,6 +224,15 @@ def grabcut_region(image: np.ndarray, box: Sequence[float], prior: np.ndarray, i
     return _main_component(out, (x + w / 2.0, y + h / 2.0))
 
 
+def _recut(image: np.ndarray, seed_mask: np.ndarray, pad_frac: float = 0.25, agree_iou: float = 0.4) -> np.ndarray:
+    """GrabCut seeded by ``seed_mask`` inside its box widened by ``pad_frac`` of its side; the seed
+    itself where the cut disagrees with it (IoU <= ``agree_iou``: GrabCut lost the object)."""
+    x, y, w, h = mask_box(seed_mask)
+    p = pad_frac * max(w, h)
+    cut = grabcut_region(image, (x - p, y - p, w + 2 * p, h + 2 * p), np.where(seed_mask, 1.0, -1.0))
+    return cut if mask_iou(cut, seed_mask) > agree_iou else seed_mask
+
+
 def _main_component(mask: np.ndarray, centre_xy: tuple[float, float]) -> np.ndarray:
     """The connected component of ``mask`` nearest ``centre_xy`` (by area over distance), with any
     other component at least half its size (an occluder may cut an object in two)."""
@@ -250,7 +259,7 @@ def propose_regions(
     region_px: int | None = None,
     min_area_px: int = 150,
     merge_iou: float = 0.6,
-    grabcut: bool = False,
+    grabcut: bool = True,
     seed: int = 0,
 ) -> list[Proposal]:
     """Instance proposals for the library's objects in ``image`` (H, W, 3) RGB uint8.
@@ -258,11 +267,12 @@ def propose_regions(
     Per object (``obj_ids``, default every object of the library with colours): the ``per_object``
     best windows of :func:`candidate_windows` over the superpixel colour log-likelihood ratio, at
     the sizes ``diameters_mm`` allows in ``camera`` for depths ``depth_range_mm``. A window's mask
-    is its superpixels of positive ratio (the connected part at its centre) or, with ``grabcut``,
-    :func:`grabcut_region`'s cut. (Measured, best 3 windows per object: share of objects with a
-    proposal of box IoU >= 0.5, LM-O real 47% with superpixel masks, 20% with GrabCut; synthetic
-    79% / 81%. The pose stage cuts the object out again, seeded by its pose, so the default is
-    the superpixel mask.) Proposals of different objects covering the same pixels (mask IoU >=
+    is its superpixels of positive ratio (the connected part at its centre), then, with
+    ``grabcut``, cut again by GrabCut seeded with that mask in its box widened by a quarter; the cut
+    is kept where it agrees with the seed (IoU > 0.4). (Measured, best of 3 windows per object: mask
+    IoU with the true visible mask > 0.85 for 61% of objects on synthetic scenes and 11% on LM-O
+    with the re-cut, 36% / 1% with the superpixel mask alone; GrabCut seeded by the window's
+    colour evidence alone: 61% / 10%, but with many empty cuts on LM-O, mean IoU 0.17 against 0.41.) Proposals of different objects covering the same pixels (mask IoU >=
     ``merge_iou``) are merged into one with both as candidates. Returns proposals best first; every
     candidate list is sorted by the mean log-likelihood ratio inside the mask.
     """
@@ -283,13 +293,12 @@ def propose_regions(
         llr_map = sp.paint(U[i])
         sides = object_sides_px(camera, float(diameters_mm[o]), depth_range_mm, n_scales=7)
         for box, score in candidate_windows(llr_map, sides, top_n=per_object):
-            if grabcut:
-                mask = grabcut_region(image, box, llr_map)
-            else:
-                x, y, w, h = (int(v) for v in box)
-                mask = np.zeros(llr_map.shape, bool)
-                mask[y:y + h, x:x + w] = llr_map[y:y + h, x:x + w] > 0
-                mask = _main_component(mask, (x + w / 2.0, y + h / 2.0))
+            x, y, w, h = (int(v) for v in box)
+            mask = np.zeros(llr_map.shape, bool)
+            mask[y:y + h, x:x + w] = llr_map[y:y + h, x:x + w] > 0
+            mask = _main_component(mask, (x + w / 2.0, y + h / 2.0))
+            if grabcut and mask.sum() >= min_area_px:
+                mask = _recut(image, mask)
             if mask.sum() < min_area_px:
                 continue
             raw.append(Proposal(mask, mask_box(mask), score, [(o, float(llr_map[mask].mean()))]))
