@@ -89,3 +89,36 @@ def sphere_model() -> ObjectModel:
 
 def look_at_pose(distance_mm: float, rotvec=(0.0, 0.0, 0.0), offset_xy=(0.0, 0.0)) -> Pose:
     return Pose.from_rotvec(np.asarray(rotvec, float), [offset_xy[0], offset_xy[1], distance_mm])
+
+
+def noise_background(seed: int, shape=(480, 640)) -> np.ndarray:
+    """A smooth random colour image (uint8 RGB): clutter without objects."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur(rng.uniform(40, 215, shape + (3,)).astype(np.float32), (0, 0), 3).astype(np.uint8)
+
+
+@pytest.fixture(scope="session")
+def scene(lmo_models, renderer):
+    """LM-O objects 9 (duck) and 1 (ape) rendered on a noise background: (image, camera, truths,
+    visible masks)."""
+    from finepose.geometry import Viewpoint, viewpoint_to_pose
+
+    cam = Camera.from_intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480)
+    truths = {
+        9: viewpoint_to_pose(Viewpoint(60.0, 30.0, 0.0, 650.0), ray=cam.pixel_rays([[200.0, 250.0]])[0]),
+        1: viewpoint_to_pose(Viewpoint(200.0, 20.0, 0.0, 600.0), ray=cam.pixel_rays([[450.0, 220.0]])[0]),
+    }
+    objs = [(lmo_models[k], p) for k, p in truths.items()]
+    res = renderer.render(cam, objs, rgb=True, ambient=0.45)
+    image = np.where((res.mask > 0)[..., None], res.rgb, noise_background(1))
+    masks = {k: res.mask == i + 1 for i, k in enumerate(truths)}
+    return image, cam, truths, masks
+
+
+@pytest.fixture(scope="session")
+def duck_ape_library(lmo_models, renderer):
+    from finepose.coarse import build_library
+
+    return build_library({k: lmo_models[k] for k in (1, 9)}, renderer, views="ico2")

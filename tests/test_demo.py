@@ -1,10 +1,11 @@
 import json
+import os
 import subprocess
 import sys
 
 import numpy as np
 
-from finepose.demo import demo_data_dir, run_demo
+from finepose.demo import demo_data_dir, run_demo, run_refine_demo
 
 
 def test_demo_data_ships_with_attribution():
@@ -14,8 +15,28 @@ def test_demo_data_ships_with_attribution():
     assert len(scene["gt"]) == 8 and len(list((d / "models").glob("obj_*.ply"))) == 8
 
 
-def test_demo_refines_the_shipped_scene(tmp_path):
-    rows = run_demo(tmp_path / "demo", features="none")
+def test_demo_finds_the_objects(tmp_path, monkeypatch):
+    """The main job: library built (then cached), the objects found from the images alone."""
+    monkeypatch.setenv("FINEPOSE_CACHE", str(tmp_path / "cache"))
+    report = run_demo(tmp_path / "demo")
+    assert not report.library_cached and list((tmp_path / "cache").glob("demo-lmo-*.npz"))
+    real, syn = report.scenes
+    assert len(real.rows) == 8 and len(syn.rows) == 5
+    # The synthetic scene is found well; the real image is hard for colour proposals (see README).
+    good = [r for r in syn.rows if r.found and r.rot_deg < 10 and r.trans_mm < 20]
+    assert len(good) >= 3
+    for name in ("real.png", "synthetic.png", "real_truth.png", "synthetic_truth.png", "results.json"):
+        assert (tmp_path / "demo" / name).is_file()
+    # The command: the cached library, tables on stdout.
+    env = {**os.environ, "FINEPOSE_CACHE": str(tmp_path / "cache")}
+    r = subprocess.run([sys.executable, "-m", "finepose.cli", "demo", "--out", str(tmp_path / "d")], capture_output=True,
+                       text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    assert "loaded from the cache" in r.stdout and "duck" in r.stdout and "synthetic image" in r.stdout
+
+
+def test_refine_demo(tmp_path):
+    rows = run_refine_demo(tmp_path / "demo", features="none")
     assert len(rows) == 8
     start = np.median([r.init_trans_mm for r in rows])
     final = np.median([r.trans_mm for r in rows])
@@ -23,10 +44,3 @@ def test_demo_refines_the_shipped_scene(tmp_path):
     assert all(np.isfinite(r.rot_deg) and r.time_s > 0 for r in rows)
     for name in ("start.png", "refined.png", "results.json"):
         assert (tmp_path / "demo" / name).is_file()
-
-
-def test_demo_command(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "finepose.cli", "demo", "--out", str(tmp_path / "d"), "--features", "none"],
-                       capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert "duck" in r.stdout and "refined.png" in r.stdout

@@ -121,7 +121,9 @@ def test_full_tier_matching_and_failures(lmo_dataset, tmp_path):
     assert s["metrics"]["classification_accuracy"] == pytest.approx(len(ok_rows) / len(out.rows))
     write_outputs(out, tmp_path / "out", overlays=2)
     back = read_results_csv(tmp_path / "out" / "results.csv")
-    assert len(back) == len(ok_rows)
+    # Every estimate of the images that ran is a result, matched or not (BOP results list all).
+    ok_images = sorted({(r["scene_id"], r["im_id"]) for r in ok_rows})
+    assert len(back) == sum(len(lmo_dataset.image(*k).gt) + 1 for k in ok_images)
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     for key in ("dataset", "estimator", "tier", "n_images", "n_targets", "metrics", "timing"):
         assert key in summary

@@ -2,21 +2,14 @@ import numpy as np
 import pytest
 
 from finepose import FineposeError
-from finepose.coarse import build_library
-from finepose.geometry import Camera, Viewpoint, viewpoint_to_pose
+from conftest import noise_background
+from finepose.geometry import Camera
 from finepose.propose import mask_box, mask_iou, propose_regions, slic_superpixels
 from finepose.propose.classical import candidate_windows, grabcut_region, object_sides_px
 
 
-def _noise_background(seed: int, shape=(480, 640)) -> np.ndarray:
-    import cv2
-
-    rng = np.random.default_rng(seed)
-    return cv2.GaussianBlur(rng.uniform(40, 215, shape + (3,)).astype(np.float32), (0, 0), 3).astype(np.uint8)
-
-
 def test_slic_superpixels_cover_the_image():
-    img = _noise_background(0)
+    img = noise_background(0)
     img[100:200, 300:420] = (250, 20, 20)
     sp = slic_superpixels(img, region_px=16)
     assert sp.labels.shape == img.shape[:2] and sp.labels.min() == 0 and sp.labels.max() == len(sp) - 1
@@ -52,26 +45,6 @@ def test_mask_helpers():
     b = np.zeros_like(a)
     b[2:5, 5:9] = True
     assert mask_iou(a, b) == pytest.approx(6 / 18)
-
-
-@pytest.fixture(scope="module")
-def scene(lmo_models, renderer):
-    """Objects 9 (duck) and 1 (ape) rendered on a noise background, with their truths."""
-    cam = Camera.from_intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480)
-    truths = {
-        9: viewpoint_to_pose(Viewpoint(60.0, 30.0, 0.0, 650.0), ray=cam.pixel_rays([[200.0, 250.0]])[0]),
-        1: viewpoint_to_pose(Viewpoint(200.0, 20.0, 0.0, 600.0), ray=cam.pixel_rays([[450.0, 220.0]])[0]),
-    }
-    objs = [(lmo_models[k], p) for k, p in truths.items()]
-    res = renderer.render(cam, objs, rgb=True, ambient=0.45)
-    image = np.where((res.mask > 0)[..., None], res.rgb, _noise_background(1))
-    masks = {k: res.mask == i + 1 for i, k in enumerate(truths)}
-    return image, cam, truths, masks
-
-
-@pytest.fixture(scope="module")
-def duck_ape_library(lmo_models, renderer):
-    return build_library({k: lmo_models[k] for k in (1, 9)}, renderer, views="ico2")
 
 
 def test_proposals_on_a_rendered_scene(scene, duck_ape_library, lmo_models):

@@ -176,14 +176,52 @@ def gt_masks_cmd(
 @app.command("demo")
 def demo_cmd(
     out: Path = typer.Option(Path("out/demo"), "--out", help="Folder for the overlays and results.json."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the starting-pose perturbations."),
-    features: str = typer.Option("ensemble", "--features", help="bhog, shape-context, chamfer, ensemble or none."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the synthetic scene (and of the refine tier's starting poses)."),
+    tier: str = typer.Option("full", "--tier", help="full: find the objects from the images alone; refine: fine alignment from perturbed true poses."),
+    features: str = typer.Option("ensemble", "--features", help="Refine tier: bhog, shape-context, chamfer, ensemble or none."),
 ) -> None:
-    """Fine alignment on a real LM-O image shipped in the package: start vs refined errors, overlays."""
+    """Find the 8 LM-O objects in a real LM-O image and a synthetic scene shipped with the package."""
     from finepose.demo import run_demo
 
+    if tier == "refine":
+        _refine_demo(out, seed, features)
+        return
+    if tier != "full":
+        raise FineposeError(f"--tier must be full or refine, got {tier!r}")
+    with _progress() as prog:
+        task = prog.add_task("exemplar library (built once, then cached)", total=8)
+        state = {}
+
+        def scene(name: str) -> None:
+            if "scene" not in state:
+                prog.update(task, completed=8)
+                state["scene"] = prog.add_task("finding objects", total=2)
+            else:
+                prog.advance(state["scene"])
+
+        report = run_demo(out, seed=seed, on_library=lambda _: prog.advance(task), on_scene=scene)
+    out_console.print(f"library: {'loaded from the cache' if report.library_cached else 'built and cached'} in {report.library_s:.1f} s")
+    for sc in report.scenes:
+        t = Table(title=f"{sc.scene} image: {sum(r.found for r in sc.rows)} of {len(sc.rows)} objects found in {sc.time_s:.1f} s")
+        t.add_column("object", no_wrap=True)
+        for col in ("visible", "found", "score", "rot err deg", "t err mm", "MSPD px"):
+            t.add_column(col, justify="right")
+        for r in sc.rows:
+            f = (lambda v, p=1: "–" if v is None else f"{v:.{p}f}")
+            t.add_row(f"{r.obj_id} {r.name}", f"{r.visib_fract:.0%}", "yes" if r.found else "no", f(r.score, 2), f(r.rot_deg),
+                      f(r.trans_mm), f(r.mspd_px))
+        out_console.print(t)
+        if sc.false_positives:
+            out_console.print(f"  also reported, matching no true object: {', '.join(str(o) for o in sc.false_positives)}")
+    out_console.print("rot err is symmetry-aware; score is the fit confidence (0..1); objects scoring under 0.5 are not reported")
+    out_console.print(f"wrote {out}/real.png, synthetic.png (estimates), real_truth.png, synthetic_truth.png and results.json")
+
+
+def _refine_demo(out: Path, seed: int, features: str) -> None:
+    from finepose.demo import run_refine_demo
+
     with console.status("refining the 8 LM-O objects of the shipped image..."):
-        rows = run_demo(out, seed=seed, features=features)
+        rows = run_refine_demo(out, seed=seed, features=features)
     t = Table(title="LM-O image 768: start = truth turned 15 deg, shifted 10% d, 5% z")
     t.add_column("object", no_wrap=True)
     for col in ("vis", "rot0 deg", "t0 mm", "rot deg", "t mm", "MSPD px", "score", "s"):
@@ -194,7 +232,6 @@ def demo_cmd(
     out_console.print(t)
     out_console.print("rot0/t0: start errors; rot/t/MSPD: after refinement (symmetry-aware); score: fit confidence 0..1")
     out_console.print(f"wrote {out / 'start.png'} (starting poses), {out / 'refined.png'} (refined) and {out / 'results.json'}")
-    out_console.print("Region proposals and coarse pose from the image alone are not part of the demo yet.")
 
 
 # ---------------------------------------------------------------- refine
@@ -264,7 +301,7 @@ def estimate_cmd(
     camera: Path = typer.Option(..., "--camera", help="Camera JSON (BOP camera.json or one scene_camera.json entry), the same for every image."),
     out: Path = typer.Option(..., "--out", help="Output folder: <image>/poses.json, <image>/overlay.png, results.csv."),
     models: Optional[Path] = typer.Option(None, "--models", help="Models of the library's objects (default: where the library was built from)."),
-    min_score: float = typer.Option(0.3, "--min-score", help="Drop detections scoring below this (0..1)."),
+    min_score: float = typer.Option(0.5, "--min-score", help="Drop detections scoring below this (0..1)."),
     per_object: int = typer.Option(3, "--per-object", help="Region proposals per library object."),
     max_refine: int = typer.Option(10, "--max-refine", help="At most this many (region, object) pairs refined per image."),
     features: str = typer.Option("none", "--features", help="Fine-alignment features: none, bhog, shape-context, chamfer, ensemble."),
@@ -331,6 +368,7 @@ def synth_cmd(
     height: int = typer.Option(480, "--height", help="Image height, px."),
     split: str = typer.Option("test", "--split", help="Split folder to write."),
     seed: int = typer.Option(0, "--seed", help="Random seed: the same seed gives the same dataset."),
+    rest: str = typer.Option("stable", "--rest", help="stable: objects lie in any stable pose; upright: they stand on their model z axis."),
 ) -> None:
     """Generate synthetic tabletop scenes of the models as a BOP dataset (rgb, depth, masks, gt)."""
     from finepose.data.synth import SynthConfig, generate
@@ -339,7 +377,7 @@ def synth_cmd(
 
     cfg = SynthConfig(
         scenes=scenes, images_per_scene=images_per_scene, objects=_parse_range(objects, "--objects"),
-        distractors=_parse_range(distractors, "--distractors"), width=width, height=height, seed=seed, split=split,
+        distractors=_parse_range(distractors, "--distractors"), width=width, height=height, seed=seed, split=split, rest=rest,
     )
     ms = load_models(models, scale=scale)
     with _progress() as prog:

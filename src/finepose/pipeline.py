@@ -32,9 +32,15 @@ class PipelineOptions:
         max_refine: at most this many (proposal, object) pairs are refined per image, the
             strongest proposals first (bounds the time per image).
         max_iterations: LM-ICP iterations per refinement.
+        screen_iterations: LM-ICP iterations of each hypothesis before the best is finished.
+        segment_max_side_px: the object is segmented at most this size in the refinement.
         features: fine-alignment correspondence source (see :func:`finepose.fine.refine`).
         refine: False gives the nearest-exemplar baseline: the best hypothesis's pose, unrefined.
-        min_score: estimates scoring below are dropped (0..1, the fit score of the refinement).
+        min_score: estimates scoring below are dropped. The score (0..1) is the mean of the
+            refinement's fit (silhouette IoU with the object's segmentation and edge support) and
+            the lightness correlation of the rendered model with the image inside its outline
+            (negative counted as 0): a region that merely has the object's colours and some
+            outline fits the first, not the second.
         nms_iou: an estimate whose rendered silhouette overlaps a better one's by this IoU or more
             is dropped: two objects do not fill the same pixels.
         depth_range_mm: depths the objects may be at (sets the proposal window sizes).
@@ -45,9 +51,11 @@ class PipelineOptions:
     top_k: int = 3
     max_refine: int = 8
     max_iterations: int = 15
+    screen_iterations: int = 8
+    segment_max_side_px: int = 160
     features: str = "none"
     refine: bool = True
-    min_score: float = 0.0
+    min_score: float = 0.5
     nms_iou: float = 0.3
     depth_range_mm: tuple[float, float] = (300.0, 2000.0)
 
@@ -65,11 +73,12 @@ def find_objects(
 
     ``models`` maps object ids to their models (those of the library; extra ones are ignored).
     ``proposals`` replaces the classical proposals (e.g. CNN ones). Each :class:`Estimate` has the
-    pose, ``score`` (0..1; the refinement's fit: silhouette IoU with the object's segmentation and
-    edge support), ``box`` (the projected model's visible box), ``coarse_pose``, and in ``extra``:
-    ``mask`` (H, W bool, the pixels where this object is in front), ``hidden_fraction`` (share of
-    its silhouette that objects in front hide), ``in_front_of`` / ``behind`` (indices into the
-    returned list), ``proposal_score``, ``exemplar``, ``roll_deg``.
+    pose, ``score`` (0..1, see :class:`PipelineOptions`; the nearest-exemplar baseline gives the
+    proposal's score instead), ``box`` (the projected model's visible box), ``coarse_pose``, and
+    in ``extra``: ``mask`` (H, W bool, the pixels where this object is in front),
+    ``hidden_fraction`` (share of its silhouette that objects in front hide), ``in_front_of`` /
+    ``behind`` (indices into the returned list), ``fit_score``, ``shading``, ``proposal_score``,
+    ``exemplar``, ``roll_deg``.
     """
     from threadpoolctl import threadpool_limits
 
@@ -82,7 +91,7 @@ def find_objects(
 
 def _find_objects(image, camera, library, models, opt: PipelineOptions, proposals, renderer) -> list[Estimate]:
     from finepose.coarse.identify import coarse_hypotheses
-    from finepose.fine.refine import refine, silhouette_iou
+    from finepose.fine.refine import refine, shading_agreement, silhouette_iou
     from finepose.propose.classical import propose_regions
 
     camera.check_image(image, "image")
@@ -114,12 +123,17 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
         # refinement (aligned briefly, the best fit finished): measured, 43% of targets within 6 deg
         # against 29% refining the best-screened hypothesis alone.
         est = refine(image, camera, models[o], screened[0].pose, features=opt.features, renderer=renderer,
-                     init_uncertainty=(30.0, 0.3, 0.3), max_iterations=opt.max_iterations, segment_max_side_px=160,
-                     other_starts=[h.pose for h in screened[1:]])
+                     init_uncertainty=(30.0, 0.3, 0.3), max_iterations=opt.max_iterations,
+                     segment_max_side_px=opt.segment_max_side_px, other_starts=[h.pose for h in screened[1:]],
+                     screen_iterations=opt.screen_iterations)
         if not est.ok:
             continue
         won = screened[est.extra.get("start", 0)] if est.extra.get("start", 0) < len(screened) else screened[0]
         est.coarse_pose = won.pose
+        # The detection score: the outline's fit and the shading inside it (see PipelineOptions).
+        shade = shading_agreement(renderer, camera, models[o].proxy(), est.pose, image)
+        est.extra.update(fit_score=est.score, shading=shade)
+        est.score = 0.5 * (est.score + max(shade, 0.0))
         est.extra.update(extra, exemplar=won.exemplar, roll_deg=won.roll_deg)
         found.append(est)
     kept = _suppress(found, models, camera, renderer, opt)

@@ -50,6 +50,8 @@ class NearestExemplarEstimator(Estimator):
             d = getattr(defaults, k)
             pipe[k] = tuple(float(x) for x in v) if isinstance(d, tuple) else type(d)(v)
         pipe["refine"] = self.refines
+        # Evaluation keeps every estimate (recall and AR count them all; precision is reported).
+        pipe.setdefault("min_score", 0.0)
         self.pipeline_options = PipelineOptions(**pipe)
 
     def estimate_image(self, image, camera) -> list[Estimate]:

@@ -50,8 +50,11 @@ class SynthConfig:
     distance_mm: tuple[float, float] = (450.0, 1300.0)
     seed: int = 0
     split: str = "test"
+    rest: str = "stable"  # "stable": any stable resting pose; "upright": standing on the model's own z axis
 
     def __post_init__(self) -> None:
+        if self.rest not in ("stable", "upright"):
+            raise FineposeError(f"--rest must be stable or upright, got {self.rest!r}")
         lo, hi = self.objects
         if not (1 <= lo <= hi):
             raise FineposeError(f"--objects must be MIN-MAX with 1 <= MIN <= MAX, got {lo}-{hi}")
@@ -81,18 +84,24 @@ class _StableSet:
     footprints: list[np.ndarray] = field(default_factory=list)  # per pose: (k, 2) hull of xy, mm
 
 
-def stable_poses(model: ObjectModel, max_poses: int = 6) -> _StableSet:
-    """The model's most probable resting poses on a plane (trimesh), with their footprints."""
+def stable_poses(model: ObjectModel, max_poses: int = 6, upright: bool = False) -> _StableSet:
+    """The model's most probable resting poses on a plane (trimesh), with their footprints; with
+    ``upright`` the one pose standing on the model's own z axis (as LM-O's objects stand)."""
     import trimesh
     from scipy.spatial import ConvexHull
 
-    mesh = trimesh.Trimesh(model.vertices.astype(np.float64), model.faces, process=False)
-    try:
-        # Resting poses depend only on the hull and the centre of mass: the hull is much faster.
-        com = mesh.center_mass if mesh.is_watertight else mesh.centroid
-        T, p = trimesh.poses.compute_stable_poses(mesh.convex_hull, center_mass=com, n_samples=1)
-    except Exception:  # degenerate hulls (flat meshes): rest on the model's own XY plane
+    if upright:
         T, p = np.eye(4)[None], np.ones(1)
+        T[0, 2, 3] = -float(model.vertices[:, 2].min())
+        max_poses = 1
+    else:
+        mesh = trimesh.Trimesh(model.vertices.astype(np.float64), model.faces, process=False)
+        try:
+            # Resting poses depend only on the hull and the centre of mass: the hull is much faster.
+            com = mesh.center_mass if mesh.is_watertight else mesh.centroid
+            T, p = trimesh.poses.compute_stable_poses(mesh.convex_hull, center_mass=com, n_samples=1)
+        except Exception:  # degenerate hulls (flat meshes): rest on the model's own XY plane
+            T, p = np.eye(4)[None], np.ones(1)
     if len(T) == 0:
         T, p = np.eye(4)[None], np.ones(1)
     order = np.argsort(-p)[:max_poses]
@@ -270,7 +279,7 @@ def generate(
     out_dir = Path(out_dir)
     camera = config.camera()
     photos = _photos()
-    stables = {k: stable_poses(m) for k, m in models.items()}
+    stables = {k: stable_poses(m, upright=config.rest == "upright") for k, m in models.items()}
     ids = sorted(models)
     with atomic_path(out_dir) as tmp:
         tmp.mkdir(parents=True)

@@ -200,28 +200,36 @@ def target_metrics(st: _WorkerState, im: BopImage, gt, est: Estimate | None, dep
     return row
 
 
-def _match_full(st: _WorkerState, im: BopImage, targets: list, ests: list[Estimate]) -> tuple[list[Estimate | None], int]:
-    """Greedy one-to-one matching of image-level estimates to targets: by score, to the unmatched
-    target of the same object whose box overlaps most (IoU >= 0.5). Returns per target its estimate
-    (or None) and the number of estimates matched (true positives)."""
-    K = im.camera.K
-    gt_boxes = [_projected_box(st.models[g.obj_id], g.pose, K, st.points[g.obj_id]) for g in targets]
+def match_estimates(targets: list[tuple[int, list[float] | None]], ests: list[Estimate],
+                    est_boxes: list[list[float] | None]) -> tuple[list[Estimate | None], int]:
+    """Greedy one-to-one matching of image-level estimates to targets ``(obj_id, box)``: by score,
+    each estimate (with its box ``est_boxes[i]``) to the unmatched target of the same object whose
+    box overlaps most (IoU >= 0.5). Returns per target its estimate (or None) and the number of
+    estimates matched (true positives)."""
     matched: list[Estimate | None] = [None] * len(targets)
     tp = 0
-    for e in sorted((e for e in ests if e.ok), key=lambda e: -e.score):
-        box = list(e.box) if e.box is not None else _projected_box(st.models[e.obj_id], e.pose, K, st.points[e.obj_id])
-        if box is None:
+    for i in sorted(range(len(ests)), key=lambda i: -ests[i].score):
+        e, box = ests[i], est_boxes[i]
+        if not e.ok or box is None:
             continue
         best, best_iou = None, 0.5
-        for i, g in enumerate(targets):
-            if matched[i] is None and g.obj_id == e.obj_id and gt_boxes[i] is not None:
-                iou = M.box_iou(box, gt_boxes[i])
+        for j, (obj_id, gbox) in enumerate(targets):
+            if matched[j] is None and obj_id == e.obj_id and gbox is not None:
+                iou = M.box_iou(box, gbox)
                 if iou >= best_iou:
-                    best, best_iou = i, iou
+                    best, best_iou = j, iou
         if best is not None:
             matched[best] = e
             tp += 1
     return matched, tp
+
+
+def _match_full(st: _WorkerState, im: BopImage, targets: list, ests: list[Estimate]) -> tuple[list[Estimate | None], int]:
+    K = im.camera.K
+    gts = [(g.obj_id, _projected_box(st.models[g.obj_id], g.pose, K, st.points[g.obj_id])) for g in targets]
+    # Like with like: the projected box of the whole model at the estimated and at the true pose.
+    boxes = [_projected_box(st.models[e.obj_id], e.pose, K, st.points[e.obj_id]) if e.ok else None for e in ests]
+    return match_estimates(gts, ests, boxes)
 
 
 def run_image(job: ImageJob, cfg: EvalConfig) -> dict[str, Any]:
@@ -234,8 +242,10 @@ def run_image(job: ImageJob, cfg: EvalConfig) -> dict[str, Any]:
         depth = im.read_depth()
         targets = [im.gt[i] for i in job.gt_ids]
         ests: list[Estimate | None] = []
+        found: list[Estimate] = []
         n_est = 0
         tp = 0
+        t_img = 0.0
         if cfg.tier == "full":
             t0 = time.perf_counter()
             found = st.estimator.estimate_image(image, im.camera)
@@ -264,11 +274,11 @@ def run_image(job: ImageJob, cfg: EvalConfig) -> dict[str, Any]:
         rows = [target_metrics(st, im, g, e, depth) for g, e in zip(targets, ests)]
         for r in rows:
             r["init_pose_given"] = cfg.tier == "refine"
-        est_time = sum(r["time_s"] for r in rows)
-        results = []
-        for g, e in zip(targets, ests):
-            if e is not None and e.ok:
-                results.append(BopResult(im.scene_id, im.im_id, e.obj_id, float(e.score), e.pose, est_time))
+        # The full tier's time is the image's (unmatched estimates cost time too); the others' the
+        # sum over the targets.
+        est_time = t_img if cfg.tier == "full" else sum(r["time_s"] for r in rows)
+        reported = [e for e in found if e.ok] if cfg.tier == "full" else [e for e in ests if e is not None and e.ok]
+        results = [BopResult(im.scene_id, im.im_id, e.obj_id, float(e.score), e.pose, est_time) for e in reported]
         return {"scene_id": job.scene_id, "im_id": job.im_id, "rows": rows, "results": results, "error": None,
                 "n_estimates": n_est, "true_positives": tp, "image_time_s": est_time,
                 "wall_s": time.perf_counter() - t_start}

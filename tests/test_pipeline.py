@@ -1,0 +1,104 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import noise_background
+from finepose import FineposeError
+from finepose.data.poses import mask_to_rle, read_poses_json, rle_to_mask
+from finepose.evaluate import metrics as M
+from finepose.pipeline import PipelineOptions, find_objects, list_images
+
+
+@pytest.fixture(scope="module")
+def found(scene, duck_ape_library, lmo_models, renderer):
+    image, cam, truths, masks = scene
+    return find_objects(image, cam, duck_ape_library, {k: lmo_models[k] for k in (1, 9)}, renderer=renderer)
+
+
+def test_find_objects_on_a_rendered_scene(found, scene, lmo_models):
+    image, cam, truths, masks = scene
+    assert sorted(e.obj_id for e in found) == [1, 9]
+    for e in found:
+        truth = truths[e.obj_id]
+        m = lmo_models[e.obj_id]
+        assert M.symmetric_rotation_error_deg(e.pose.R, truth.R, m.symmetry_transforms()[0]) < 5.0
+        assert M.translation_error_mm(e.pose.t, truth.t) < 0.05 * truth.t[2]
+        assert 0.5 <= e.score <= 1.0 and e.coarse_pose is not None
+        # The visible mask is the rendered one and the two objects do not overlap here.
+        assert M.box_iou(e.box, e.box) == 1.0
+        inter = np.logical_and(e.extra["mask"], masks[e.obj_id]).sum()
+        assert inter / np.logical_or(e.extra["mask"], masks[e.obj_id]).sum() > 0.8
+        assert e.extra["hidden_fraction"] < 0.05 and e.extra["behind"] == [] and e.extra["in_front_of"] == []
+
+
+def test_an_image_without_the_objects_gives_nothing(duck_ape_library, lmo_models, camera):
+    for seed in (0, 5):
+        assert find_objects(noise_background(seed), camera, duck_ape_library, {k: lmo_models[k] for k in (1, 9)}) == []
+
+
+def test_depth_order_of_overlapping_objects(lmo_models, renderer, camera):
+    """The object in front keeps its whole silhouette; the one behind gets the rest, flagged."""
+    from finepose.estimate import Estimate
+    from finepose.geometry import Pose
+    from finepose.pipeline import _depth_order
+
+    front = Estimate(9, Pose(np.eye(3), np.array([0.0, 0.0, 500.0])), score=0.9)
+    back = Estimate(1, Pose(np.eye(3), np.array([20.0, 0.0, 700.0])), score=0.8)
+    ests = [back, front]
+    _depth_order(ests, lmo_models, camera, renderer)
+    assert front.extra["hidden_fraction"] == 0.0 and front.extra["behind"] == []
+    assert back.extra["hidden_fraction"] > 0.2 and back.extra["behind"] == [1] and front.extra["in_front_of"] == [0]
+    alone = renderer.render_mask(camera, lmo_models[1], back.pose) > 0
+    assert back.extra["mask"].sum() < alone.sum() and not np.logical_and(back.extra["mask"], front.extra["mask"]).any()
+
+
+def test_rle_round_trip():
+    rng = np.random.default_rng(0)
+    m = rng.uniform(size=(48, 64)) > 0.7
+    rle = mask_to_rle(m)
+    assert rle["size"] == [48, 64] and isinstance(rle["counts"], str)
+    np.testing.assert_array_equal(rle_to_mask(json.loads(json.dumps(rle))), m)
+
+
+def test_list_images(tmp_path):
+    (tmp_path / "a.png").write_bytes(b"x")
+    (tmp_path / "b.txt").write_text("no")
+    assert list_images([tmp_path]) == [tmp_path / "a.png"]
+    with pytest.raises(FineposeError, match="no such image"):
+        list_images([tmp_path / "none.png"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FineposeError, match="no images"):
+        list_images([tmp_path / "empty"])
+
+
+def test_estimate_command(tmp_path, scene, duck_ape_library, lmo_root):
+    from finepose.data.io import write_image
+
+    image, cam, truths, masks = scene
+    imgs = tmp_path / "images"
+    imgs.mkdir()
+    write_image(imgs / "scene.png", image)
+    write_image(imgs / "empty.png", noise_background(3))
+    (tmp_path / "camera.json").write_text(json.dumps(cam.to_dict()))
+    lib = duck_ape_library.save(tmp_path / "lib.npz")
+    cmd = [sys.executable, "-m", "finepose.cli", "estimate", str(imgs), "--library", str(lib), "--camera",
+           str(tmp_path / "camera.json"), "--models", str(lmo_root / "models"), "--out", str(tmp_path / "out")]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    poses = read_poses_json(tmp_path / "out" / "scene" / "poses.json")
+    assert sorted(o for o, _, _ in poses) == [1, 9]
+    assert read_poses_json(tmp_path / "out" / "empty" / "poses.json") == []
+    assert (tmp_path / "out" / "scene" / "overlay.png").is_file()
+    rows = (tmp_path / "out" / "results.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("scene_id,im_id,obj_id") and len(rows) == 3
+    rec = json.loads((tmp_path / "out" / "scene" / "poses.json").read_text())
+    assert rle_to_mask(rec["objects"][0]["mask"]).shape == (480, 640)
+    # Bad input: an image of another size than the camera's, a missing library.
+    write_image(imgs / "small.png", image[:240, :320])
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 2 and "small.png" in r.stderr and "640x480" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run(cmd[:6] + [str(tmp_path / "none.npz")] + cmd[7:], capture_output=True, text=True)
+    assert r.returncode == 2 and "no such library" in r.stderr
