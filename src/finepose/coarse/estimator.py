@@ -77,7 +77,8 @@ class NearestExemplarEstimator(Estimator):
 
 @register_estimator
 class PipelineEstimator(NearestExemplarEstimator):
-    """Coarse hypotheses from the exemplars, the best ``top_k`` refined, the best fit kept."""
+    """Coarse hypotheses from the exemplars, the best ``top_k`` refined together (all as starts of
+    one refinement), the best fit kept."""
 
     name = "pipeline"
     tiers = ("box", "full")
@@ -86,7 +87,7 @@ class PipelineEstimator(NearestExemplarEstimator):
     def __init__(self, models, library: str | None = None, views: str = "thesis", top_k: int | None = None, features: str = "none",
                  silhouette_weight: float = 0.0, **kw):
         super().__init__(models, library=library, views=views, silhouette_weight=silhouette_weight, **kw)
-        self.top_k = int(top_k) if top_k is not None else 3
+        self.top_k = int(top_k) if top_k is not None else 5
         self.features = features
         self.pipeline_options.features = features
         if top_k is not None:
@@ -102,14 +103,16 @@ class PipelineEstimator(NearestExemplarEstimator):
         mask = target.mask if target.mask is not None else segment_in_box(image, target.box)
         hyps = coarse_hypotheses(self.library, image, camera, target.box, obj_ids=[target.obj_id], top_k=self.top_k, mask=mask,
                                  silhouette_weight=self.silhouette_weight)
-        best = None
-        for h in hyps:
-            est = refine(image, camera, target.model, h.pose, mask=target.mask, box=target.box, features=self.features,
-                         init_uncertainty=(30.0, 0.3, 0.3))
-            if est.ok and (best is None or est.score > best.score):
-                best = est
-        if best is None:
-            return Estimate(target.obj_id, None, failed="no hypothesis could be refined", time_s=time.perf_counter() - t0)
-        best.coarse_pose = hyps[0].pose
+        if not hyps:
+            return Estimate(target.obj_id, None, failed="no exemplar of this object in the library")
+        # Every hypothesis starts one refinement (each aligned briefly, the best fit finished); the
+        # box is the object's exact visible box here, so the refinement's box term holds it.
+        best = refine(image, camera, target.model, hyps[0].pose, mask=target.mask, box=target.box, features=self.features,
+                      init_uncertainty=(30.0, 0.3, 0.3), other_starts=[h.pose for h in hyps[1:]])
+        if not best.ok:
+            best.time_s = time.perf_counter() - t0
+            return best
+        k = best.extra.get("start", 0)
+        best.coarse_pose = hyps[k if k < len(hyps) else 0].pose
         best.time_s = time.perf_counter() - t0
         return best
