@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -142,6 +142,7 @@ def refine(
     segment_max_side_px: int = 220,
     other_starts: Sequence[Pose] = (),
     screen_iterations: int = 8,
+    init_joints: Mapping[str, float] | None = None,
 ) -> Estimate:
     """Recover the exact pose of ``model`` in ``image`` from ``init_pose`` by aligning its silhouette
     contour with the object's contour (shape features, PROSAC, LM-ICP).
@@ -177,6 +178,13 @@ def refine(
         silhouette with the object's mask, 0..1), RE and RMSE (normalised contour coordinates),
         iterations, the error trace (px) and time; ``failed`` says why when no pose could be given.
     """
+    from finepose.models.articulated import ArticulatedModel
+
+    if isinstance(model, ArticulatedModel):
+        from finepose.fine.articulated import refine_articulated
+
+        return refine_articulated(image, camera, model, init_pose, init_joints, mask=mask, box=box, renderer=renderer,
+                                  init_uncertainty=init_uncertainty)
     t0 = time.perf_counter()
     if features not in FEATURES + ("none",):
         raise FineposeError(f"features must be one of {', '.join(FEATURES + ('none',))}, got {features!r}")

@@ -1,0 +1,227 @@
+"""Articulated fine alignment (thesis §3.2.3, eq. 3.8-3.10): LM-ICP over the global pose and the
+joint values together. A contour point of link ``l`` moves with the global pose and with every
+joint between the root and ``l``: ``x = exp(w) R (T_l(q) p) + t + v``; joint values stay within
+their limits (bounded least squares).
+
+Each round renders every link at the current estimate into one frame (mutual occlusion, the link
+of every silhouette pixel known), takes the silhouette contour with each point's link and
+link-frame 3D point, matches it to the observed contour both ways (oriented nearest points), and
+solves for the update with the correspondences fixed (Huber-robust point-to-line distances, a
+prior on the initial pose).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from finepose.errors import FineposeError
+from finepose.estimate import Estimate
+from finepose.geometry.camera import Camera
+from finepose.geometry.pose import Pose
+from finepose.geometry.projection import backproject
+from finepose.models.articulated import ArticulatedModel
+from finepose.render.contour import _oriented, _outer_boundary, resample_closed, tangent_angles
+from finepose.render.renderer import RenderResult, Renderer, default_renderer
+
+
+def render_articulated(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping[str, float],
+                       **kwargs) -> tuple[RenderResult, list[str]]:
+    """Every link at ``pose`` and configuration ``q`` in one frame; instance ``i + 1`` in the mask is
+    link ``names[i]``. ``kwargs`` go to :meth:`Renderer.render` (``rgb=True`` etc.)."""
+    parts = model.posed_links(q)
+    objs = [(m, pose @ Pose(T[:3, :3], T[:3, 3])) for _, m, T in parts]
+    return renderer.render(camera, objs, **kwargs), [lk for lk, _, _ in parts]
+
+
+@dataclass
+class LinkContour:
+    """The articulated silhouette's contour: ``points`` (N, 2) px, ``tangents`` (N,), ``link`` (N,)
+    index into the model's ``links``, ``p_link`` (N, 3) the surface point behind each contour point
+    in its link's frame, ``outside`` (N,) off the image."""
+
+    points: np.ndarray
+    tangents: np.ndarray
+    link: np.ndarray
+    p_link: np.ndarray
+    outside: np.ndarray
+
+
+def articulated_contour(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping[str, float],
+                        n_points: int = 200) -> tuple[LinkContour, np.ndarray]:
+    """The contour at (``pose``, ``q``) and the silhouette mask (H, W) bool."""
+    res, names = render_articulated(renderer, camera, model, pose, q)
+    sil = res.mask > 0
+    if not sil.any():
+        raise FineposeError(f"model {model.name}: projects to nothing at this pose")
+    boundary = _oriented(_outer_boundary(sil, f"model {model.name}"))
+    inst = res.mask[boundary[:, 1], boundary[:, 0]] - 1
+    z = res.depth[boundary[:, 1], boundary[:, 0]].astype(np.float64)
+    uv = boundary + 0.5
+    p_model = (backproject(uv, z, camera.K) - pose.t) @ pose.R
+    T = model.link_transforms(q)
+    link_idx = np.array([model.links.index(names[i]) for i in inst])
+    p_link = np.empty_like(p_model)
+    for k, lk in enumerate(model.links):
+        sel = link_idx == k
+        if sel.any():
+            Ti = np.linalg.inv(T[lk])
+            p_link[sel] = p_model[sel] @ Ti[:3, :3].T + Ti[:3, 3]
+    pts, p3, lf = resample_closed(uv, n_points, p_link, link_idx.astype(np.float64)[:, None])
+    lf = lf[:, 0]
+    # Resampling interpolates between neighbours: a point between two links takes the nearer one's.
+    lf = np.rint(lf).astype(int)
+    x, y = pts[:, 0], pts[:, 1]
+    outside = (x < 0.5) | (y < 0.5) | (x > camera.width - 0.5) | (y > camera.height - 0.5)
+    return LinkContour(pts, tangent_angles(pts, 2), lf, p3, outside), sil
+
+
+def _project(camera: Camera, pose: Pose, model: ArticulatedModel, q: np.ndarray, link: np.ndarray, p_link: np.ndarray) -> np.ndarray:
+    T = model.link_transforms(model.q_dict(q))
+    out = np.empty_like(p_link)
+    for k, lk in enumerate(model.links):
+        sel = link == k
+        if sel.any():
+            out[sel] = p_link[sel] @ T[lk][:3, :3].T + T[lk][:3, 3]
+    return camera.project(pose.apply(out))
+
+
+def _apply(pose: Pose, x: np.ndarray) -> Pose:
+    return Pose(Rotation.from_rotvec(x[:3]).as_matrix() @ pose.R, pose.t + x[3:6])
+
+
+def silhouette_iou_articulated(renderer, camera, model, pose, q, mask) -> float:
+    _, sil = articulated_contour(renderer, camera, model, pose, q, 16)
+    union = np.logical_or(sil, mask).sum()
+    return float(np.logical_and(sil, mask).sum() / union) if union else 0.0
+
+
+def refine_articulated(
+    image: np.ndarray,
+    camera: Camera,
+    model: ArticulatedModel,
+    init_pose: Pose,
+    init_joints: Mapping[str, float] | None = None,
+    mask: np.ndarray | None = None,
+    box: Sequence[float] | None = None,
+    renderer: Renderer | None = None,
+    n_points: int = 200,
+    rounds: int = 12,
+    init_uncertainty: tuple[float, float, float] | None = (20.0, 0.15, 0.1),
+    joints: bool = True,
+    huber_px: float = 2.0,
+) -> Estimate:
+    """Recover the pose and joint values of an articulated ``model`` in ``image`` from an initial
+    pose and configuration (default: every joint at 0 or mid-range).
+
+    ``mask`` is the object's visible mask if known; otherwise it is segmented with GrabCut seeded by
+    the silhouette at the start. ``joints=False`` keeps the joint values fixed (rigid alignment,
+    for comparison). ``init_uncertainty`` is the prior on the initial pose as in
+    :func:`finepose.fine.refine`. Returns an :class:`Estimate` whose ``extra["joints"]`` holds the
+    joint values (rad / mm) and ``score`` the silhouette IoU with the object's mask.
+    """
+    from finepose.fine.evidence import gather_evidence, segment_object
+    from finepose.fine.lm_icp import ImageEvidence
+
+    t0 = time.perf_counter()
+    camera.check_image(image, "image")
+    renderer = renderer or default_renderer()
+    q0 = model.check_q(init_joints or {}, "initial joint values")
+    q0 = model.clip_q(q0)
+
+    def failed(reason: str) -> Estimate:
+        return Estimate(model.obj_id, None, failed=reason, time_s=time.perf_counter() - t0, extra={"joints": q0})
+
+    if init_pose.t[2] <= 0:
+        return failed(f"the initial pose is behind the camera (t_z = {init_pose.t[2]:.1f} mm)")
+    try:
+        if mask is not None:
+            camera.check_image(mask, "mask")
+            obs = np.asarray(mask, bool)
+        else:
+            posed = model.posed(q0)
+            obs = segment_object(image, camera, posed, init_pose, renderer, tuple(box) if box is not None else None)
+            renderer.forget(posed)
+        ev = gather_evidence(obs, tuple(box) if box is not None else None, n_points)
+    except FineposeError as exc:
+        return failed(str(exc))
+    dense = ImageEvidence.from_contour(ev.dense)
+    img_pts = ev.sampled.points[~ev.sampled.occluded]
+    img_ang = ev.sampled.tangents[~ev.sampled.occluded]
+
+    nq = len(model.joints)
+    lo = np.concatenate([np.full(6, -np.inf), [j.lower for j in model.joints]])
+    hi = np.concatenate([np.full(6, np.inf), [j.upper for j in model.joints]])
+    q_start = model.q_vector(q0)
+    prior = None
+    if init_uncertainty is not None:
+        r_deg, xy_frac, z_frac = init_uncertainty
+        d = model.diameter_mm(q0)
+        prior = np.array([np.radians(r_deg)] * 3 + [xy_frac * d] * 2 + [z_frac * float(init_pose.t[2])])
+    pose, qv = init_pose, q_start.copy()
+    trace: list[float] = []
+    for _ in range(rounds):
+        try:
+            c, _sil = articulated_contour(renderer, camera, model, pose, model.q_dict(qv), n_points)
+        except FineposeError:
+            break
+        span = max(np.ptp(c.points[:, 0]), np.ptp(c.points[:, 1]))
+        gate = max(10.0, 0.25 * span)
+        # Model -> image: each model contour point to its oriented nearest observed point.
+        ok_m = ~c.outside
+        mi, _ = dense.match(c.points[ok_m], c.tangents[ok_m], gate)
+        m_sel = np.nonzero(ok_m)[0][mi >= 0]
+        m_tgt = dense.points[mi[mi >= 0]]
+        m_nrm = dense.normals[mi[mi >= 0]]
+        # Image -> model: each observed point to its nearest model contour point.
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(np.column_stack([c.points, 8.0 * np.cos(c.tangents), 8.0 * np.sin(c.tangents)]))
+        dd, jj = tree.query(np.column_stack([img_pts, 8.0 * np.cos(img_ang), 8.0 * np.sin(img_ang)]), distance_upper_bound=gate)
+        keep = np.isfinite(dd)
+        i_src = jj[keep]
+        i_tgt = img_pts[keep]
+        i_nrm = np.column_stack([np.sin(img_ang[keep]), -np.cos(img_ang[keep])])
+        link = np.concatenate([c.link[m_sel], c.link[i_src]])
+        p_link = np.concatenate([c.p_link[m_sel], c.p_link[i_src]])
+        tgt = np.concatenate([m_tgt, i_tgt])
+        nrm = np.concatenate([m_nrm, i_nrm])
+        if len(tgt) < 8:
+            break
+        base_pose, base_q = pose, qv.copy()
+
+        def residuals(x: np.ndarray) -> np.ndarray:
+            p = _apply(base_pose, x[:6])
+            uv = _project(camera, p, model, x[6:] if joints else base_q, link, p_link)
+            r = np.einsum("ij,ij->i", uv - tgt, nrm) / np.sqrt(len(tgt))
+            if prior is not None:
+                # Prior on the initial pose (not the round's start), on rotation and translation.
+                dR = p.R @ init_pose.R.T
+                w = Rotation.from_matrix(dR).as_rotvec()
+                dt = p.t - init_pose.t
+                r = np.concatenate([r, np.concatenate([w, dt]) / prior / np.sqrt(2.0)])
+            return r
+
+        x0 = np.concatenate([np.zeros(6), base_q])
+        bounds = (lo, hi) if joints and nq else (lo[:6], hi[:6])
+        if not (joints and nq):
+            x0 = x0[:6]
+        x0 = np.clip(x0, bounds[0] + 1e-12, bounds[1] - 1e-12)
+        sol = least_squares(residuals, x0, bounds=bounds, loss="huber", f_scale=huber_px / np.sqrt(len(tgt)), max_nfev=40,
+                            x_scale=np.concatenate([[0.05] * 3, [2.0] * 3, [0.1] * (len(x0) - 6)]))
+        pose = _apply(base_pose, sol.x[:6])
+        if joints and nq:
+            qv = sol.x[6:]
+        r_px = np.abs(np.einsum("ij,ij->i", _project(camera, pose, model, qv, link, p_link) - tgt, nrm))
+        trace.append(float(np.mean(np.minimum(r_px, 3 * huber_px))))
+        if len(trace) >= 5 and abs(trace[-2] - trace[-1]) < 0.02:
+            break
+    q_final = model.q_dict(qv)
+    score = silhouette_iou_articulated(renderer, camera, model, pose, q_final, ev.mask)
+    return Estimate(model.obj_id, pose, score=score, time_s=time.perf_counter() - t0, box=tuple(box) if box is not None else None,
+                    iterations=len(trace), error_trace=trace, extra={"joints": q_final})
