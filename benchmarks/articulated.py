@@ -70,7 +70,7 @@ def main() -> None:
                 visible[sl] = False
             if visible.sum() < 300:
                 continue
-            init = perturb_pose(truth, m.diameter_mm(q), rng, 15.0, 0.1, 0.05)
+            init = perturb_pose(truth, m.diameter_at(q), rng, 15.0, 0.1, 0.05)
             q0 = m.clip_q({k: v + (1 if rng.uniform() < 0.5 else -1) * np.radians(20.0) for k, v in q.items()})
             uv_true = cam.project(truth.apply(m.vertices(q)))
             row = {"object": name, "case": done, "visible": float(visible.sum() / full.sum())}

@@ -414,6 +414,7 @@ def eval_cmd(
     init_rot_deg: float = typer.Option(15.0, "--init-rot-deg", help="refine tier: initial rotation error, deg."),
     init_trans_frac: float = typer.Option(0.1, "--init-trans-frac", help="refine tier: sideways shift, x diameter."),
     init_depth_frac: float = typer.Option(0.05, "--init-depth-frac", help="refine tier: depth shift, x z."),
+    init_joint_deg: float = typer.Option(20.0, "--init-joint-deg", help="refine tier, articulated objects: offset of every revolute joint, deg (prismatic joints: 20% of their range)."),
     oracle_mask: bool = typer.Option(False, "--oracle-mask", help="Also give the estimator the true visible mask."),
     workers: int = typer.Option(1, "--workers", help="Local Dask worker processes (1: run in this process)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Address of a running Dask scheduler (instead of --workers)."),
@@ -431,6 +432,7 @@ def eval_cmd(
     cfg = EvalConfig(
         dataset=str(dataset), estimator=estimator, tier=tier, split=split, targets=str(targets) if targets else None,
         limit=limit, init_rot_deg=init_rot_deg, init_trans_frac=init_trans_frac, init_depth_frac=init_depth_frac,
+        init_joint_deg=init_joint_deg,
         oracle_mask=oracle_mask, seed=seed, options=_parse_options(option),
     )
     n_jobs = len(select_jobs(BopDataset(dataset, split), cfg.targets, limit)[0])
@@ -443,7 +445,10 @@ def eval_cmd(
     t.add_column("metric")
     t.add_column("value", justify="right")
     for k in ("ar_mspd", "ar_mssd", "ar_vsd", "recall_adds_0.1d", "rot_err_deg_median", "trans_err_mm_median",
-              "within_5deg_5cm", "within_6deg", "coarse_within_20deg", "classification_accuracy"):
+              "within_5deg_5cm", "within_6deg", "coarse_within_20deg", "classification_accuracy",
+              "detection_precision", "detection_recall", "joint_err_median", "within_5deg_joint3_mspd5px"):
+        if k not in m:
+            continue
         v = m.get(k)
         t.add_row(k, "–" if v is None else f"{v:.3f}")
     tm = outcome.summary["timing"]

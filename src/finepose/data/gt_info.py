@@ -40,6 +40,18 @@ def visible_mask(dist_model: np.ndarray, dist_test: np.ndarray, delta_mm: float 
     return (dist_model > 0) & (((dist_model - dist_test) <= delta_mm) | (dist_test == 0))
 
 
+def instance_model(model, gt) -> ObjectModel:
+    """The rigid mesh of one annotated instance: the model itself, or an articulated model posed at
+    the instance's ``joints`` (from ``scene_gt.json``)."""
+    from finepose.models.articulated import ArticulatedModel
+
+    if isinstance(model, ArticulatedModel):
+        if "joints" not in gt.extra:
+            raise FineposeError(f"object {gt.obj_id} is articulated but its scene_gt entry {gt.gt_id} has no joints")
+        return model.posed(gt.extra["joints"])
+    return model
+
+
 def compute_gt_info(
     image: BopImage,
     models: Mapping[int, ObjectModel],
@@ -58,7 +70,7 @@ def compute_gt_info(
     cam = image.camera
     W, H = cam.width, cam.height
     K = cam.K
-    insts = [(models[g.obj_id], g.pose) for g in image.gt]
+    insts = [(instance_model(models[g.obj_id], g), g.pose) for g in image.gt]
     if depth_mm is None:
         scene_depth = renderer.render(cam, insts).depth if insts else np.zeros((H, W), np.float32)
     else:
@@ -95,6 +107,9 @@ def compute_gt_info(
             "visib_fract": px_visib / px_all if px_all > 0 else 0.0,
         }
         out.append(InstanceGt(info=info, mask=mask, mask_visib=visib))
+    for (model, _), g in zip(insts, image.gt):
+        if model is not models[g.obj_id]:
+            renderer.forget(model)  # a posed articulated mesh, used once
     return out
 
 

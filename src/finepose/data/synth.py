@@ -75,6 +75,7 @@ class _Placed:
     color: tuple[float, float, float] | None
     annotated: bool
     obj_id: int = 0
+    joints: dict | None = None  # articulated objects: the joint values it was posed at
 
 
 @dataclass
@@ -279,7 +280,10 @@ def generate(
     out_dir = Path(out_dir)
     camera = config.camera()
     photos = _photos()
-    stables = {k: stable_poses(m, upright=config.rest == "upright") for k, m in models.items()}
+    from finepose.models.articulated import ArticulatedModel
+
+    # Articulated objects rest in poses of their sampled configuration, found per instance.
+    stables = {k: stable_poses(m, upright=config.rest == "upright") for k, m in models.items() if not isinstance(m, ArticulatedModel)}
     ids = sorted(models)
     with atomic_path(out_dir) as tmp:
         tmp.mkdir(parents=True)
@@ -302,11 +306,18 @@ def _write_scene(scene_id, scene_dir: Path, models, ids, stables, photos, camera
     placed: list[_Placed] = []
     for obj_id in chosen:
         m = models[obj_id]
-        pose = _place(rng, fp, stables[obj_id], radius)
+        joints = None
+        if obj_id in stables:
+            stable = stables[obj_id]
+        else:  # articulated: a configuration uniform within the limits, then its resting poses
+            joints = m.sample_q(rng)
+            m = m.posed(joints)
+            stable = stable_poses(m, upright=cfg.rest == "upright")
+        pose = _place(rng, fp, stable, radius)
         if pose is None:
             continue
         color = None if m.has_color else tuple(rng.uniform(0.15, 0.95, 3))
-        placed.append(_Placed(m, pose, color, True, int(obj_id)))
+        placed.append(_Placed(m, pose, color, True, int(obj_id), joints))
     if not placed:
         raise FineposeError(f"scene {scene_id}: no object could be placed on the table")
     for _ in range(int(rng.integers(cfg.distractors[0], cfg.distractors[1] + 1))):
@@ -338,18 +349,21 @@ def _write_scene(scene_id, scene_dir: Path, models, ids, stables, photos, camera
         write_image(scene_dir / "rgb" / f"{im_id:06d}.png", rgb)
         depth_units = np.clip(np.round(res.depth / DEPTH_SCALE), 0, 65535).astype(np.uint16)
         write_image(scene_dir / "depth" / f"{im_id:06d}.png", depth_units)
-        gt = [GtInstance(k, p.obj_id, T_wc @ p.world) for k, p in enumerate(annotated)]
+        gt = [GtInstance(k, p.obj_id, T_wc @ p.world, extra={"joints": p.joints} if p.joints else {}) for k, p in enumerate(annotated)]
         image = BopImage(scene_id, im_id, camera, DEPTH_SCALE, gt, scene_dir)
         insts = compute_gt_info(image, models, renderer, depth_mm=depth_units.astype(np.float32) * DEPTH_SCALE)
         for g, x in zip(gt, insts):
             write_mask_png(scene_dir / "mask" / f"{im_id:06d}_{g.gt_id:06d}.png", x.mask)
             write_mask_png(scene_dir / "mask_visib" / f"{im_id:06d}_{g.gt_id:06d}.png", x.mask_visib)
         cams[im_id] = (camera, DEPTH_SCALE, T_wc)
-        gts[im_id] = [{"obj_id": g.obj_id, "pose": g.pose} for g in gt]
+        gts[im_id] = [{"obj_id": g.obj_id, "pose": g.pose, **g.extra} for g in gt]
         infos[im_id] = [x.info for x in insts]
         if on_image is not None:
             on_image()
     renderer.forget(table)
+    for p in placed:
+        if p.joints is not None:
+            renderer.forget(p.model)
     save_scene_camera(scene_dir / "scene_camera.json", cams)
     save_scene_gt(scene_dir / "scene_gt.json", gts)
     save_scene_gt_info(scene_dir / "scene_gt_info.json", infos)

@@ -39,6 +39,7 @@ class EvalConfig:
     init_trans_frac: float = 0.1
     init_depth_frac: float = 0.05
     oracle_mask: bool = False
+    init_joint_deg: float = 20.0
     seed: int = 0
     options: dict[str, Any] = field(default_factory=dict)
 
@@ -126,9 +127,13 @@ class _WorkerState:
         self.renderer = default_renderer()
         # MSSD/MSPD take a maximum and ADD a mean: a spread subsample suffices. ADD-S searches the
         # truth for nearest points, which a sparse subsample inflates: it searches every vertex.
-        self.points = {k: m.eval_points(5000) for k, m in self.models.items()}
-        self.dense = {k: m.vertices.astype(np.float64) for k, m in self.models.items()}
-        self.syms = {k: m.symmetry_transforms() for k, m in self.models.items()}
+        from finepose.models.articulated import ArticulatedModel
+
+        # Articulated objects' points depend on the joint values: taken per target instead.
+        rigid = {k: m for k, m in self.models.items() if not isinstance(m, ArticulatedModel)}
+        self.points = {k: m.eval_points(5000) for k, m in rigid.items()}
+        self.dense = {k: m.vertices.astype(np.float64) for k, m in rigid.items()}
+        self.syms = {k: m.symmetry_transforms() for k, m in rigid.items()}
 
 
 _STATE: dict[tuple, _WorkerState] = {}
@@ -151,11 +156,26 @@ def _projected_box(model: ObjectModel, pose: Pose, K: np.ndarray, points: np.nda
     return [float(lo[0]), float(lo[1]), float(hi[0] - lo[0]), float(hi[1] - lo[1])]
 
 
+def _articulated_metrics(model, im: BopImage, gt, est: Estimate) -> dict[str, Any]:
+    """Pose errors of an articulated target on its vertices at the estimated and the true joint
+    values, and the joint errors (deg / mm)."""
+    q_gt = model.check_q(gt.extra.get("joints", {}), "scene_gt joints")
+    q_est = model.check_q(est.extra.get("joints", model.default_q()), "estimated joints")
+    V_gt, V_est = model.vertices(q_gt), model.vertices(q_est)
+    keep = np.linspace(0, len(V_gt) - 1, min(len(V_gt), 5000)).astype(int)
+    err = M.paired_point_errors(est.pose.apply(V_est[keep]), gt.pose.apply(V_gt[keep]), im.camera.K)
+    je = model.joint_errors(q_est, q_gt)
+    return {**err, "joint_err": je, "joint_err_max": max(je.values()) if je else 0.0, "est_joints": q_est, "gt_joints": q_gt}
+
+
 def target_metrics(st: _WorkerState, im: BopImage, gt, est: Estimate | None, depth: np.ndarray | None) -> dict[str, Any]:
     """Every metric of one target; errors are ``inf`` where there is no usable estimate."""
+    from finepose.models.articulated import ArticulatedModel
+
     model = st.models[gt.obj_id]
     K = im.camera.K
-    pts, syms = st.points[gt.obj_id], st.syms[gt.obj_id]
+    articulated = isinstance(model, ArticulatedModel)
+    pts, syms = (None, (np.eye(3)[None], np.zeros((1, 3)))) if articulated else (st.points[gt.obj_id], st.syms[gt.obj_id])
     row: dict[str, Any] = {
         "scene_id": im.scene_id, "im_id": im.im_id, "obj_id": gt.obj_id, "gt_id": gt.gt_id,
         "visib_fract": gt.visib_fract, "diameter_mm": model.diameter_mm,
@@ -177,20 +197,32 @@ def target_metrics(st: _WorkerState, im: BopImage, gt, est: Estimate | None, dep
         row.update(rot_err_deg=inf, rot_err_sym_deg=inf, trans_err_mm=inf, add_mm=inf, adds_mm=inf, mssd_mm=inf,
                    mspd_px=inf, viewpoint_mpe=2.0, azimuth_err_deg=inf, elevation_err_deg=inf,
                    vsd=[1.0] * len(M.VSD_TAUS_FRAC) if depth is not None else None, coarse_rot_err_deg=None)
+        if articulated:
+            row.update(joint_err=None, joint_err_max=inf)
         return row
     p = est.pose
     row.update(
         rot_err_deg=M.rotation_error_deg(p.R, gt.pose.R),
         rot_err_sym_deg=M.symmetric_rotation_error_deg(p.R, gt.pose.R, syms[0]),
         trans_err_mm=M.translation_error_mm(p.t, gt.pose.t),
-        add_mm=M.add(p, gt.pose, pts), adds_mm=M.adds(p, gt.pose, pts, st.dense[gt.obj_id]),
-        mssd_mm=M.mssd(p, gt.pose, pts, syms), mspd_px=M.mspd(p, gt.pose, pts, K, syms),
         viewpoint_mpe=M.viewpoint_mpe(p, gt.pose),
     )
+    if articulated:
+        row.update(_articulated_metrics(model, im, gt, est))
+    else:
+        row.update(add_mm=M.add(p, gt.pose, pts), adds_mm=M.adds(p, gt.pose, pts, st.dense[gt.obj_id]),
+                   mssd_mm=M.mssd(p, gt.pose, pts, syms), mspd_px=M.mspd(p, gt.pose, pts, K, syms))
     row["azimuth_err_deg"], row["elevation_err_deg"] = M.azimuth_elevation_errors_deg(p, gt.pose)
     if depth is not None:
-        d_est = st.renderer.render_depth(im.camera, model, p)
-        d_gt = st.renderer.render_depth(im.camera, model, gt.pose)
+        if articulated:
+            m_est, m_gt = model.posed(est.extra.get("joints", model.default_q())), model.posed(gt.extra["joints"])
+        else:
+            m_est = m_gt = model
+        d_est = st.renderer.render_depth(im.camera, m_est, p)
+        d_gt = st.renderer.render_depth(im.camera, m_gt, gt.pose)
+        if articulated:
+            st.renderer.forget(m_est)
+            st.renderer.forget(m_gt)
         row["vsd"] = M.vsd_errors(d_est, d_gt, depth, K, model.diameter_mm)
     else:
         row["vsd"] = None
@@ -258,17 +290,20 @@ def run_image(job: ImageJob, cfg: EvalConfig) -> dict[str, Any]:
             for g in targets:
                 model = st.models[g.obj_id]
                 box = g.bbox_visib
-                init = None
+                init = init_joints = None
                 if cfg.tier == "refine":
                     rng = _target_rng(cfg.seed, im.scene_id, im.im_id, g.gt_id)
                     init = perturb_pose(g.pose, model.diameter_mm, rng, cfg.init_rot_deg, cfg.init_trans_frac, cfg.init_depth_frac)
+                    if "joints" in g.extra and hasattr(model, "perturbed_q"):
+                        init_joints = model.perturbed_q(g.extra["joints"], rng, cfg.init_joint_deg)
                 mask = None
                 if cfg.oracle_mask:
                     mask = im.read_mask(g.gt_id, visible=True)
                     if mask is None:
                         raise FineposeError(f"{im.scene_dir}: --oracle-mask needs mask_visib/ (run: finepose bop gt-masks)")
                 t0 = time.perf_counter()
-                e = st.estimator.estimate_target(image, im.camera, TargetInput(g.obj_id, model, tuple(box) if box else None, init, mask))
+                e = st.estimator.estimate_target(image, im.camera, TargetInput(g.obj_id, model, tuple(box) if box else None, init, mask,
+                                                                               init_joints))
                 e.time_s = e.time_s or (time.perf_counter() - t0)
                 ests.append(e)
         rows = [target_metrics(st, im, g, e, depth) for g, e in zip(targets, ests)]
@@ -426,6 +461,11 @@ def _metrics_block(rows: list[dict[str, Any]], image_width: int) -> dict[str, An
     }
     ars = [out["ar_mssd"], out["ar_mspd"]] + ([out["ar_vsd"]] if out["ar_vsd"] is not None else [])
     out["ar_bop"] = float(np.mean(ars))
+    if any("joint_err_max" in r for r in rows):
+        jr = [r for r in rows if "joint_err_max" in r]
+        je = np.array([r["joint_err_max"] for r in jr])
+        out["joint_err_median"] = _finite_median(list(je))
+        out["within_5deg_joint3_mspd5px"] = float(np.mean([(r["rot_err_sym_deg"] < 5) & (r["joint_err_max"] < 3) & (r["mspd_px"] < 5) for r in jr]))
     coarse = [r["coarse_rot_err_deg"] for r in rows]
     out["coarse_within_20deg"] = float(np.mean([c is not None and c < 20.0 for c in coarse])) if any(c is not None for c in coarse) else None
     re = [r["re"] for r in rows if r["re"] is not None and math.isfinite(r["re"])]

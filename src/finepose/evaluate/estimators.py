@@ -33,6 +33,7 @@ class TargetInput:
     box: tuple[float, float, float, float] | None
     init_pose: Pose | None = None
     mask: np.ndarray | None = None
+    init_joints: dict[str, float] | None = None  # articulated objects, refine tier
 
 
 class Estimator:

@@ -110,6 +110,16 @@ def mspd(
     return best
 
 
+def paired_point_errors(est_cam: np.ndarray, gt_cam: np.ndarray, K: np.ndarray) -> dict[str, float]:
+    """ADD, ADD-S, MSSD (mm) and MSPD (px) between two camera-frame point sets (N, 3) that pair up
+    row by row: an articulated object's vertices at the estimated and at the true pose and joint
+    values (no symmetries)."""
+    d = np.linalg.norm(est_cam - gt_cam, axis=1)
+    nn, _ = cKDTree(gt_cam).query(est_cam, k=1)
+    px = np.linalg.norm(project_points(est_cam, K) - project_points(gt_cam, K), axis=1)
+    return {"add_mm": float(d.mean()), "adds_mm": float(np.mean(nn)), "mssd_mm": float(d.max()), "mspd_px": float(px.max())}
+
+
 def vsd_errors(
     depth_est: np.ndarray,
     depth_gt: np.ndarray,

@@ -20,7 +20,7 @@ PER_TARGET_COLUMNS = [
     "scene_id", "im_id", "obj_id", "gt_id", "visib_fract", "est_obj_id", "score", "failed",
     "rot_err_deg", "rot_err_sym_deg", "trans_err_mm", "add_mm", "adds_mm", "mssd_mm", "mspd_px", "vsd_mean",
     "viewpoint_mpe", "azimuth_err_deg", "elevation_err_deg", "coarse_rot_err_deg", "re", "rmse", "iterations",
-    "time_s", "diameter_mm", "est_R", "est_t", "gt_R", "gt_t",
+    "time_s", "diameter_mm", "est_R", "est_t", "gt_R", "gt_t", "joint_err_max", "joint_err", "est_joints", "gt_joints",
 ]
 
 
@@ -40,6 +40,8 @@ def _clean(x: Any) -> Any:
 def _cell(v: Any) -> str:
     if v is None:
         return ""
+    if isinstance(v, dict):  # joint values / errors of articulated objects, by joint name
+        return json.dumps({k: round(float(x), 6) for k, x in v.items()})
     if isinstance(v, (list, tuple)):
         return " ".join(f"{float(x):.8g}" for x in v)
     if isinstance(v, float):
@@ -122,8 +124,11 @@ def _one_overlay(im, model, renderer, r: dict[str, Any], folder: Path) -> tuple[
 
     est = Pose(np.reshape(r["est_R"], (3, 3)), r["est_t"])
     gt = Pose(np.reshape(r["gt_R"], (3, 3)), r["gt_t"])
-    pic = draw_overlay(renderer, im.camera, im.read_rgb(), [(model, est)], colors=[(230, 25, 75)])
-    gt_mask = renderer.render_mask(im.camera, model, gt).astype(np.uint8)
+    m_est = m_gt = model
+    if r.get("est_joints") is not None:  # articulated: posed at the estimated and the true joint values
+        m_est, m_gt = model.posed(r["est_joints"]), model.posed(r["gt_joints"])
+    pic = draw_overlay(renderer, im.camera, im.read_rgb(), [(m_est, est)], colors=[(230, 25, 75)])
+    gt_mask = renderer.render_mask(im.camera, m_gt, gt).astype(np.uint8)
     contours, _ = cv2.findContours(gt_mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     cv2.drawContours(pic, contours, -1, (60, 220, 75), 1, lineType=cv2.LINE_AA)
     name = f"s{r['scene_id']:06d}_i{r['im_id']:06d}_g{r['gt_id']:03d}.png"

@@ -161,7 +161,7 @@ def refine_articulated(
     prior = None
     if init_uncertainty is not None:
         r_deg, xy_frac, z_frac = init_uncertainty
-        d = model.diameter_mm(q0)
+        d = model.diameter_at(q0)
         prior = np.array([np.radians(r_deg)] * 3 + [xy_frac * d] * 2 + [z_frac * float(init_pose.t[2])])
     pose, qv = init_pose, q_start.copy()
     trace: list[float] = []

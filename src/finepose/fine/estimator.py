@@ -12,7 +12,7 @@ from finepose.evaluate.estimators import Estimator, TargetInput, register_estima
 def _refine_options() -> dict[str, inspect.Parameter]:
     from finepose.fine.refine import refine
 
-    skip = {"image", "camera", "model", "init_pose", "mask", "box", "renderer"}
+    skip = {"image", "camera", "model", "init_pose", "mask", "box", "renderer", "init_joints"}
     return {k: p for k, p in inspect.signature(refine).parameters.items() if k not in skip}
 
 
@@ -39,4 +39,5 @@ class FineEstimator(Estimator):
     def estimate_target(self, image, camera, target: TargetInput) -> Estimate:
         from finepose.fine.refine import refine
 
-        return refine(image, camera, target.model, target.init_pose, mask=target.mask, box=target.box, **self.options)
+        return refine(image, camera, target.model, target.init_pose, mask=target.mask, box=target.box,
+                      init_joints=target.init_joints, **self.options)

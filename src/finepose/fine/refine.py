@@ -143,6 +143,7 @@ def refine(
     other_starts: Sequence[Pose] = (),
     screen_iterations: int = 8,
     init_joints: Mapping[str, float] | None = None,
+    articulate: bool = True,
 ) -> Estimate:
     """Recover the exact pose of ``model`` in ``image`` from ``init_pose`` by aligning its silhouette
     contour with the object's contour (shape features, PROSAC, LM-ICP).
@@ -184,7 +185,7 @@ def refine(
         from finepose.fine.articulated import refine_articulated
 
         return refine_articulated(image, camera, model, init_pose, init_joints, mask=mask, box=box, renderer=renderer,
-                                  init_uncertainty=init_uncertainty)
+                                  init_uncertainty=init_uncertainty, joints=articulate)
     t0 = time.perf_counter()
     if features not in FEATURES + ("none",):
         raise FineposeError(f"features must be one of {', '.join(FEATURES + ('none',))}, got {features!r}")

@@ -135,11 +135,43 @@ class ArticulatedModel:
         return [(lk, self.link_models[lk], T[lk]) for lk in self.links if lk in self.link_models]
 
     def vertices(self, q: Mapping[str, float]) -> np.ndarray:
-        """All link vertices in the model frame at ``q`` (V, 3), mm (for the pose metrics)."""
+        """All link vertices in the model frame at ``q`` (V, 3), mm, in the same order for every
+        configuration (so the pose metrics can pair them)."""
         return self.posed(q).vertices.astype(np.float64)
 
-    def diameter_mm(self, q: Mapping[str, float] | None = None) -> float:
+    def diameter_at(self, q: Mapping[str, float] | None = None) -> float:
+        """The diameter (mm) at configuration ``q`` (default: :meth:`default_q`)."""
         return self.posed(q or self.default_q()).diameter_mm
+
+    @property
+    def diameter_mm(self) -> float:
+        """The diameter at the default configuration (mm)."""
+        if not hasattr(self, "_diameter"):
+            self._diameter = self.diameter_at()
+        return self._diameter
+
+    @property
+    def has_color(self) -> bool:
+        return all(m.has_color for m in self.link_models.values())
+
+    def joint_errors(self, q_est: Mapping[str, float], q_true: Mapping[str, float]) -> dict[str, float]:
+        """Per joint |estimate - truth|: degrees for revolute joints, mm for prismatic ones."""
+        return {j.name: float(abs(q_est[j.name] - q_true[j.name]) * (180.0 / np.pi if j.type == "revolute" else 1.0))
+                for j in self.joints}
+
+    def perturbed_q(self, q: Mapping[str, float], rng: np.random.Generator, angle_deg: float = 20.0,
+                    range_frac: float = 0.2) -> dict[str, float]:
+        """``q`` with every revolute joint off by ``angle_deg`` and every prismatic one by
+        ``range_frac`` of its range, each with a random sign, clipped to the limits."""
+        out = {}
+        for j in self.joints:
+            step = np.radians(angle_deg) if j.type == "revolute" else range_frac * (j.upper - j.lower)
+            out[j.name] = float(np.clip(q[j.name] + (1 if rng.uniform() < 0.5 else -1) * step, j.lower, j.upper))
+        return out
+
+    def sample_q(self, rng: np.random.Generator) -> dict[str, float]:
+        """A configuration uniform within the limits."""
+        return {j.name: float(rng.uniform(j.lower, j.upper)) for j in self.joints}
 
 
 # ---------------------------------------------------------------- URDF

@@ -1,4 +1,5 @@
-"""Loading sets of models: a BOP ``models/`` folder, a folder of meshes, or one mesh file."""
+"""Loading sets of models: a BOP ``models/`` folder, a folder of meshes, or one mesh file; URDF
+files (articulated objects) wherever a mesh may be."""
 
 from __future__ import annotations
 
@@ -10,8 +11,23 @@ from finepose.models.object_model import MESH_SUFFIXES, ObjectModel, load_mesh
 
 
 def _find_mesh(folder: Path) -> Path | None:
+    """The folder's URDF if it has one (the meshes beside it are its links), else its first mesh."""
+    urdfs = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() == ".urdf")
+    if urdfs:
+        return urdfs[0]
     meshes = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
     return meshes[0] if meshes else None
+
+
+def _load_any(path: Path, obj_id: int, name: str | None, scale: float, info=None):
+    if path.suffix.lower() == ".urdf":
+        from finepose.models.articulated import load_urdf
+
+        m = load_urdf(path, obj_id=obj_id)  # URDF lengths are metres
+        if name:
+            m.name = name
+        return m
+    return load_mesh(path, obj_id=obj_id, name=name, scale=scale, info=info)
 
 
 def load_models(path: str | Path, scale: float = 1.0, obj_ids: list[int] | None = None) -> dict[int, ObjectModel]:
@@ -30,13 +46,13 @@ def load_models(path: str | Path, scale: float = 1.0, obj_ids: list[int] | None 
     if not path.exists():
         raise FineposeError(f"{path}: no such model file or folder")
     if path.is_file():
-        models = {1: load_mesh(path, obj_id=1, scale=scale)}
+        models = {1: _load_any(path, 1, None, scale)}
     elif (path / "models_info.json").is_file():
         models = _load_bop_models(path, scale, obj_ids)
     else:
         entries: list[tuple[str, Path]] = []
         for p in sorted(path.iterdir()):
-            if p.is_file() and p.suffix.lower() in MESH_SUFFIXES:
+            if p.is_file() and (p.suffix.lower() in MESH_SUFFIXES or p.suffix.lower() == ".urdf"):
                 entries.append((p.stem, p))
             elif p.is_dir() and (m := _find_mesh(p)) is not None:
                 entries.append((p.name, m))
@@ -45,7 +61,7 @@ def load_models(path: str | Path, scale: float = 1.0, obj_ids: list[int] | None 
         models = {}
         for i, (name, mesh_path) in enumerate(entries, start=1):
             if obj_ids is None or i in obj_ids:
-                models[i] = load_mesh(mesh_path, obj_id=i, name=name, scale=scale)
+                models[i] = _load_any(mesh_path, i, name, scale)
     if obj_ids is not None:
         missing = sorted(set(obj_ids) - set(models))
         if missing:
@@ -62,7 +78,7 @@ def load_model(path: str | Path, scale: float = 1.0, obj_id: int | None = None) 
         if obj_id is None and len(models) > 1:
             raise FineposeError(f"{path}: holds {len(models)} models; pick one with --obj-id")
         return next(iter(models.values()))
-    return load_mesh(path, scale=scale, obj_id=obj_id if obj_id is not None else 1)
+    return _load_any(path, obj_id if obj_id is not None else 1, None, scale)
 
 
 def _load_bop_models(folder: Path, scale: float, obj_ids: list[int] | None) -> dict[int, ObjectModel]:
@@ -75,6 +91,12 @@ def _load_bop_models(folder: Path, scale: float, obj_ids: list[int] | None) -> d
     for key, info in infos.items():
         obj_id = int(key)
         if obj_ids is not None and obj_id not in obj_ids:
+            continue
+        if "urdf" in info:  # an articulated object: its URDF and link meshes in a sub-folder
+            from finepose.models.articulated import load_urdf
+
+            urdf = folder / info["urdf"]
+            models[obj_id] = load_urdf(urdf, obj_id=obj_id)
             continue
         mesh_path = folder / f"obj_{obj_id:06d}.ply"
         if not mesh_path.is_file():
@@ -96,10 +118,21 @@ def save_bop_models(models: dict[int, ObjectModel], folder: str | Path) -> None:
     import numpy as np
     import trimesh
 
+    import shutil
+
+    from finepose.models.articulated import ArticulatedModel
+
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     infos = {}
     for obj_id, m in sorted(models.items()):
+        if isinstance(m, ArticulatedModel):
+            # The URDF with its meshes, as they are, in obj_{id}/; models_info points at it.
+            src = Path(m.source)
+            sub = folder / f"obj_{obj_id:06d}"
+            shutil.copytree(src.parent, sub, dirs_exist_ok=True)
+            infos[str(obj_id)] = {"urdf": f"{sub.name}/{src.name}", "diameter": m.diameter_mm, "joints": m.joint_names}
+            continue
         colors = None
         if m.vertex_colors is not None:
             colors = np.column_stack([np.clip(m.vertex_colors * 255, 0, 255), np.full(len(m.vertices), 255)]).astype(np.uint8)
