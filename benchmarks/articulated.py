@@ -39,6 +39,8 @@ def main() -> None:
     ap.add_argument("--cases", type=int, default=30, help="cases per object")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="benchmarks/results/articulated")
+    ap.add_argument("--rounds", type=int, default=12, help="refinement rounds")
+    ap.add_argument("--rigid-rounds", type=int, default=0, help="first rounds with the joints held")
     args = ap.parse_args()
     r = default_renderer()
     cam = Camera.from_intrinsics(572.4, 572.4, 320.0, 240.0, 640, 480)
@@ -76,7 +78,7 @@ def main() -> None:
             row = {"object": name, "case": done, "visible": float(visible.sum() / full.sum())}
             for mode, kw in (("articulated", dict(mask=visible)), ("rigid", dict(mask=visible, joints=False)), ("no-mask", {})):
                 t0 = time.perf_counter()
-                est = refine_articulated(image, cam, m, init, q0, **kw)
+                est = refine_articulated(image, cam, m, init, q0, rounds=args.rounds, rigid_rounds=args.rigid_rounds, **kw)
                 dt = time.perf_counter() - t0
                 if not est.ok:
                     row[mode] = {"ok": False, "time_s": dt}

@@ -101,55 +101,12 @@ def silhouette_iou_articulated(renderer, camera, model, pose, q, mask) -> float:
     return float(np.logical_and(sil, mask).sum() / union) if union else 0.0
 
 
-def refine_articulated(
-    image: np.ndarray,
-    camera: Camera,
-    model: ArticulatedModel,
-    init_pose: Pose,
-    init_joints: Mapping[str, float] | None = None,
-    mask: np.ndarray | None = None,
-    box: Sequence[float] | None = None,
-    renderer: Renderer | None = None,
-    n_points: int = 200,
-    rounds: int = 12,
-    init_uncertainty: tuple[float, float, float] | None = (20.0, 0.15, 0.1),
-    joints: bool = True,
-    huber_px: float = 2.0,
-) -> Estimate:
-    """Recover the pose and joint values of an articulated ``model`` in ``image`` from an initial
-    pose and configuration (default: every joint at 0 or mid-range).
-
-    ``mask`` is the object's visible mask if known; otherwise it is segmented with GrabCut seeded by
-    the silhouette at the start. ``joints=False`` keeps the joint values fixed (rigid alignment,
-    for comparison). ``init_uncertainty`` is the prior on the initial pose as in
-    :func:`finepose.fine.refine`. Returns an :class:`Estimate` whose ``extra["joints"]`` holds the
-    joint values (rad / mm) and ``score`` the silhouette IoU with the object's mask.
-    """
-    from finepose.fine.evidence import gather_evidence, segment_object
+def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px,
+           rigid_rounds, t0) -> Estimate:
+    """One alignment from (``init_pose``, ``q0``) on the evidence ``ev`` (see :func:`refine_articulated`)."""
     from finepose.fine.lm_icp import ImageEvidence
 
-    t0 = time.perf_counter()
-    camera.check_image(image, "image")
-    renderer = renderer or default_renderer()
-    q0 = model.check_q(init_joints or {}, "initial joint values")
-    q0 = model.clip_q(q0)
-
-    def failed(reason: str) -> Estimate:
-        return Estimate(model.obj_id, None, failed=reason, time_s=time.perf_counter() - t0, extra={"joints": q0})
-
-    if init_pose.t[2] <= 0:
-        return failed(f"the initial pose is behind the camera (t_z = {init_pose.t[2]:.1f} mm)")
-    try:
-        if mask is not None:
-            camera.check_image(mask, "mask")
-            obs = np.asarray(mask, bool)
-        else:
-            posed = model.posed(q0)
-            obs = segment_object(image, camera, posed, init_pose, renderer, tuple(box) if box is not None else None)
-            renderer.forget(posed)
-        ev = gather_evidence(obs, tuple(box) if box is not None else None, n_points)
-    except FineposeError as exc:
-        return failed(str(exc))
+    box = ev.box
     dense = ImageEvidence.from_contour(ev.dense)
     img_pts = ev.sampled.points[~ev.sampled.occluded]
     img_ang = ev.sampled.tangents[~ev.sampled.occluded]
@@ -165,7 +122,8 @@ def refine_articulated(
         prior = np.array([np.radians(r_deg)] * 3 + [xy_frac * d] * 2 + [z_frac * float(init_pose.t[2])])
     pose, qv = init_pose, q_start.copy()
     trace: list[float] = []
-    for _ in range(rounds):
+    for rnd in range(rounds):
+        free = joints and rnd >= rigid_rounds
         try:
             c, _sil = articulated_contour(renderer, camera, model, pose, model.q_dict(qv), n_points)
         except FineposeError:
@@ -197,7 +155,7 @@ def refine_articulated(
 
         def residuals(x: np.ndarray) -> np.ndarray:
             p = _apply(base_pose, x[:6])
-            uv = _project(camera, p, model, x[6:] if joints else base_q, link, p_link)
+            uv = _project(camera, p, model, x[6:] if free else base_q, link, p_link)
             r = np.einsum("ij,ij->i", uv - tgt, nrm) / np.sqrt(len(tgt))
             if prior is not None:
                 # Prior on the initial pose (not the round's start), on rotation and translation.
@@ -208,20 +166,91 @@ def refine_articulated(
             return r
 
         x0 = np.concatenate([np.zeros(6), base_q])
-        bounds = (lo, hi) if joints and nq else (lo[:6], hi[:6])
-        if not (joints and nq):
+        bounds = (lo, hi) if free and nq else (lo[:6], hi[:6])
+        if not (free and nq):
             x0 = x0[:6]
         x0 = np.clip(x0, bounds[0] + 1e-12, bounds[1] - 1e-12)
         sol = least_squares(residuals, x0, bounds=bounds, loss="huber", f_scale=huber_px / np.sqrt(len(tgt)), max_nfev=40,
                             x_scale=np.concatenate([[0.05] * 3, [2.0] * 3, [0.1] * (len(x0) - 6)]))
         pose = _apply(base_pose, sol.x[:6])
-        if joints and nq:
+        if free and nq:
             qv = sol.x[6:]
         r_px = np.abs(np.einsum("ij,ij->i", _project(camera, pose, model, qv, link, p_link) - tgt, nrm))
         trace.append(float(np.mean(np.minimum(r_px, 3 * huber_px))))
-        if len(trace) >= 5 and abs(trace[-2] - trace[-1]) < 0.02:
+        if rnd >= rigid_rounds + 3 and abs(trace[-2] - trace[-1]) < 0.02:
             break
     q_final = model.q_dict(qv)
     score = silhouette_iou_articulated(renderer, camera, model, pose, q_final, ev.mask)
     return Estimate(model.obj_id, pose, score=score, time_s=time.perf_counter() - t0, box=tuple(box) if box is not None else None,
                     iterations=len(trace), error_trace=trace, extra={"joints": q_final})
+
+
+def refine_articulated(
+    image: np.ndarray,
+    camera: Camera,
+    model: ArticulatedModel,
+    init_pose: Pose,
+    init_joints: Mapping[str, float] | None = None,
+    mask: np.ndarray | None = None,
+    box: Sequence[float] | None = None,
+    renderer: Renderer | None = None,
+    n_points: int = 200,
+    rounds: int = 12,
+    init_uncertainty: tuple[float, float, float] | None = (20.0, 0.15, 0.1),
+    joints: bool = True,
+    huber_px: float = 2.0,
+    rigid_rounds: int = 0,
+    restart_below: float = 0.95,
+    restart_deg: float = 20.0,
+) -> Estimate:
+    """Recover the pose and joint values of an articulated ``model`` in ``image`` from an initial
+    pose and configuration (default: every joint at 0 or mid-range).
+
+    ``mask`` is the object's visible mask if known; otherwise it is segmented with GrabCut seeded by
+    the silhouette at the start. ``joints=False`` keeps the joint values fixed (rigid alignment,
+    for comparison). ``init_uncertainty`` is the prior on the initial pose as in
+    :func:`finepose.fine.refine`; ``rigid_rounds`` first rounds hold the joints. When the result's
+    silhouette IoU with the mask is below ``restart_below``, the alignment restarts with each joint
+    in turn moved by +-``restart_deg`` (prismatic: 20% of its range) and the best fit is kept.
+    Returns an :class:`Estimate` whose ``extra["joints"]`` holds the joint values (rad / mm) and
+    ``score`` the silhouette IoU with the object's mask.
+    """
+    from finepose.fine.evidence import gather_evidence, segment_object
+
+    t0 = time.perf_counter()
+    camera.check_image(image, "image")
+    renderer = renderer or default_renderer()
+    q0 = model.clip_q(model.check_q(init_joints or {}, "initial joint values"))
+
+    def failed(reason: str) -> Estimate:
+        return Estimate(model.obj_id, None, failed=reason, time_s=time.perf_counter() - t0, extra={"joints": q0})
+
+    if init_pose.t[2] <= 0:
+        return failed(f"the initial pose is behind the camera (t_z = {init_pose.t[2]:.1f} mm)")
+    bx = tuple(box) if box is not None else None
+    try:
+        if mask is not None:
+            camera.check_image(mask, "mask")
+            obs = np.asarray(mask, bool)
+        else:
+            posed = model.posed(q0)
+            obs = segment_object(image, camera, posed, init_pose, renderer, bx)
+            renderer.forget(posed)
+        ev = gather_evidence(obs, bx, n_points)
+    except FineposeError as exc:
+        return failed(str(exc))
+    args = (ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px, rigid_rounds, t0)
+    best = _align(image, camera, model, init_pose, q0, *args)
+    if joints and model.joints and best.ok and best.score < restart_below:
+        for j in model.joints:
+            step = np.radians(restart_deg) if j.type == "revolute" else 0.2 * (j.upper - j.lower)
+            for sign in (1.0, -1.0):
+                q = dict(q0)
+                q[j.name] = float(np.clip(q0[j.name] + sign * step, j.lower, j.upper))
+                if q[j.name] == q0[j.name]:
+                    continue
+                est = _align(image, camera, model, init_pose, q, *args)
+                if est.ok and est.score > best.score:
+                    best = est
+    best.time_s = time.perf_counter() - t0
+    return best
