@@ -102,3 +102,23 @@ def test_estimate_command(tmp_path, scene, duck_ape_library, lmo_root):
     assert r.returncode == 2 and "small.png" in r.stderr and "640x480" in r.stderr and "Traceback" not in r.stderr
     r = subprocess.run(cmd[:6] + [str(tmp_path / "none.npz")] + cmd[7:], capture_output=True, text=True)
     assert r.returncode == 2 and "no such library" in r.stderr
+
+
+def test_estimate_bad_input(tmp_path, scene, duck_ape_library, lmo_root):
+    """Grey images are converted; a camera JSON without intrinsics and an unreadable image are one-line errors."""
+    import cv2
+
+    image, cam, truths, masks = scene
+    lib = duck_ape_library.save(tmp_path / "lib.npz")
+    cv2.imwrite(str(tmp_path / "grey.png"), cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))
+    (tmp_path / "camera.json").write_text(json.dumps(cam.to_dict()))
+    base = [sys.executable, "-m", "finepose.cli", "estimate", "--library", str(lib), "--models", str(lmo_root / "models"),
+            "--out", str(tmp_path / "out")]
+    r = subprocess.run(base + [str(tmp_path / "grey.png"), "--camera", str(tmp_path / "camera.json")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    (tmp_path / "nocam.json").write_text(json.dumps({"width": 640, "height": 480}))
+    r = subprocess.run(base + [str(tmp_path / "grey.png"), "--camera", str(tmp_path / "nocam.json")], capture_output=True, text=True)
+    assert r.returncode == 2 and "nocam.json" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "bad.png").write_bytes(b"not an image")
+    r = subprocess.run(base + [str(tmp_path / "bad.png"), "--camera", str(tmp_path / "camera.json")], capture_output=True, text=True)
+    assert r.returncode == 2 and "bad.png" in r.stderr and "Traceback" not in r.stderr

@@ -309,16 +309,12 @@ def estimate_cmd(
     image_id: Optional[int] = typer.Option(None, "--image-id", help="Entry of a whole scene_camera.json."),
 ) -> None:
     """Find the library's objects in images: identity, visible mask and 6-DoF pose of each."""
-    from PIL import Image
-
     from finepose.coarse.library import Library
     from finepose.data.io import read_camera
-    from finepose.pipeline import PipelineOptions, estimate_images, list_images
+    from finepose.pipeline import PipelineOptions, estimate_images, image_file_size, list_images
 
     files = list_images(images)
-    with Image.open(files[0]) as im0:
-        size = im0.size
-    cam = read_camera(camera, image_id=image_id, default_size=size)
+    cam = read_camera(camera, image_id=image_id, default_size=image_file_size(files[0]))
     lib = Library.load(library)
     ms = lib.load_models(models)
     opts = PipelineOptions(per_object=per_object, max_refine=max_refine, features=features, refine=not no_refine,

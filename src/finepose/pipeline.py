@@ -198,14 +198,19 @@ def list_images(paths: Sequence[str | Path]) -> list[Path]:
     return out
 
 
-def _check_image_file(path: Path, camera: Camera) -> None:
+def image_file_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of an image file from its header."""
     from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(path) as im:
-            w, h = im.size
+            return im.size
     except (UnidentifiedImageError, OSError) as exc:
         raise FineposeError(f"{path}: not an image format that can be read ({type(exc).__name__})") from None
+
+
+def _check_image_file(path: Path, camera: Camera) -> None:
+    w, h = image_file_size(path)
     if (w, h) != (camera.width, camera.height):
         raise FineposeError(f"{path}: image is {w}x{h} but the camera is {camera.width}x{camera.height}")
 
