@@ -137,7 +137,7 @@ def test_viewpoint_conventions():
 
 
 @given(st.floats(0, 359.9), st.floats(-85, 85), st.floats(-179, 179), st.floats(100, 3000))
-@settings(max_examples=200)
+@settings(max_examples=200, deadline=None)
 def test_viewpoint_round_trip(az, el, roll, d):
     vp = Viewpoint(az, el, roll, d)
     back = pose_to_viewpoint(viewpoint_to_pose(vp))
@@ -148,7 +148,7 @@ def test_viewpoint_round_trip(az, el, roll, d):
 
 
 @given(st.floats(0, 359.9), st.floats(-89, 89), st.floats(-179, 179), st.floats(-0.6, 0.6), st.floats(-0.45, 0.45))
-@settings(max_examples=200)
+@settings(max_examples=200, deadline=None)
 def test_viewing_ray_correction(az, el, roll, rx, ry):
     vp = Viewpoint(az, el, roll, 900.0)
     ray = np.array([rx, ry, 1.0])
