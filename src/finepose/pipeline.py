@@ -90,7 +90,6 @@ def find_objects(
 
 
 def _find_objects(image, camera, library, models, opt: PipelineOptions, proposals, renderer) -> list[Estimate]:
-    from finepose.coarse.identify import coarse_hypotheses
     from finepose.fine.refine import refine, shading_agreement, silhouette_iou
     from finepose.propose.classical import propose_regions
 
@@ -103,13 +102,8 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
     if proposals is None:
         proposals = propose_regions(image, camera, library, {o: models[o].diameter_mm for o in lib_ids}, obj_ids=lib_ids,
                                     per_object=opt.per_object, depth_range_mm=opt.depth_range_mm)
-    pairs = [(p, o) for p in sorted(proposals, key=lambda p: -p.score) for o in p.obj_ids[: opt.candidates] if o in models]
-    pairs = pairs[: opt.max_refine]
     found: list[Estimate] = []
-    for p, o in pairs:
-        hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=[o], top_k=opt.top_k, mask=p.mask)
-        if not hyps:
-            continue
+    for p, o, hyps in _pairs(proposals, library, image, camera, models, opt):
         extra = {"proposal_score": p.score, "exemplar": hyps[0].exemplar, "roll_deg": hyps[0].roll_deg}
         if not opt.refine:
             h = hyps[0]
@@ -143,6 +137,30 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
     for e in kept:
         e.time_s = elapsed / max(len(kept), 1)
     return kept
+
+
+def _pairs(proposals, library, image, camera, models, opt: PipelineOptions):
+    """(proposal, object, hypotheses) to refine, strongest proposals first, at most ``max_refine``.
+    A proposal's candidate objects are ranked by their best coarse hypothesis (appearance and
+    silhouette), and the best ``candidates`` kept: colour ranks the objects with colours, and
+    candidates without colours are told apart by shape alone."""
+    from finepose.coarse.identify import coarse_hypotheses
+
+    n = 0
+    for p in sorted(proposals, key=lambda p: -p.score):
+        cands = [o for o in p.obj_ids if o in models]
+        if not cands:
+            continue
+        hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=opt.top_k * len(cands), mask=p.mask)
+        ranked: list[int] = []
+        for h in hyps:
+            if h.obj_id not in ranked:
+                ranked.append(h.obj_id)
+        for o in ranked[: opt.candidates]:
+            yield p, o, [h for h in hyps if h.obj_id == o][: opt.top_k]
+            n += 1
+            if n >= opt.max_refine:
+                return
 
 
 def _suppress(found: list[Estimate], models, camera: Camera, renderer: Renderer, opt: PipelineOptions) -> list[Estimate]:

@@ -264,16 +264,18 @@ def propose_regions(
 ) -> list[Proposal]:
     """Instance proposals for the library's objects in ``image`` (H, W, 3) RGB uint8.
 
-    Per object (``obj_ids``, default every object of the library with colours): the ``per_object``
-    best windows of :func:`candidate_windows` over the superpixel colour log-likelihood ratio, at
+    Per object (``obj_ids``, default every object of the library): the ``per_object``
+    best windows of :func:`candidate_windows` over the superpixel colour log-likelihood ratio (for
+    objects without colours: how badly the image's three dominant colours explain a superpixel), at
     the sizes ``diameters_mm`` allows in ``camera`` for depths ``depth_range_mm``. A window's mask
     is its superpixels of positive ratio (the connected part at its centre), then, with
     ``grabcut``, cut again by GrabCut seeded with that mask in its box widened by a quarter; the cut
     is kept where it agrees with the seed (IoU > 0.4). (Measured, best of 3 windows per object: mask
     IoU with the true visible mask > 0.85 for 61% of objects on synthetic scenes and 11% on LM-O
     with the re-cut, 36% / 1% with the superpixel mask alone; GrabCut seeded by the window's
-    colour evidence alone: 61% / 10%, but with many empty cuts on LM-O, mean IoU 0.17 against 0.41.) Proposals of different objects covering the same pixels (mask IoU >=
-    ``merge_iou``) are merged into one with both as candidates. Returns proposals best first; every
+        colour evidence alone: 61% / 10%, but with many empty cuts on LM-O, mean IoU 0.17 against
+    0.41.) Proposals of different objects covering the same pixels (mask IoU >= ``merge_iou``) are
+    merged into one with all of them as candidates. Returns proposals best first; every
     candidate list is sorted by the mean log-likelihood ratio inside the mask.
     """
     camera.check_image(image, "image")
@@ -282,14 +284,22 @@ def propose_regions(
     if missing:
         raise FineposeError(f"no diameter for object ids {missing}")
     colored = [o for o in ids if o in library.colors]
-    if not colored:
-        return []
+    plain = [o for o in ids if o not in library.colors]
     H, W = image.shape[:2]
     sp = slic_superpixels(image, region_px or max(8, int(round(min(H, W) / 30))))
     bg = image_background_gmm(sp, seed=seed)
     U = object_unaries(sp, library, colored, bg)
+    if plain:
+        # Objects without colours (CAD models): whatever the scene's few dominant colours explain
+        # badly stands out (measured on synthetic scenes of plain-coloured objects: superpixel AUC
+        # object vs rest 0.96 with a 3-component GMM of the image).
+        nll = -gmm_log_likelihood(image_background_gmm(sp, n_components=3, seed=seed), sp.lab_mean)
+        spread = np.median(np.abs(nll - np.median(nll))) + 1e-6
+        generic = np.clip((nll - np.median(nll)) / spread - 2.0, -LLR_CLIP, LLR_CLIP)
+        U = np.vstack([U, np.repeat(generic[None], len(plain), axis=0)])
+    objs = colored + plain
     raw: list[Proposal] = []
-    for i, o in enumerate(colored):
+    for i, o in enumerate(objs):
         llr_map = sp.paint(U[i])
         sides = object_sides_px(camera, float(diameters_mm[o]), depth_range_mm, n_scales=7)
         for box, score in candidate_windows(llr_map, sides, top_n=per_object):
@@ -317,5 +327,5 @@ def propose_regions(
         # Re-rank the candidates on the final mask's pixels.
         inside = np.bincount(labels[q.mask], minlength=len(sp)).astype(float)
         inside /= inside.sum()
-        q.candidates = sorted(((o, float(U[colored.index(o)] @ inside)) for o in q.obj_ids), key=lambda c: -c[1])
+        q.candidates = sorted(((o, float(U[objs.index(o)] @ inside)) for o in q.obj_ids), key=lambda c: -c[1])
     return merged
