@@ -195,11 +195,10 @@ def _depth_order(ests: list[Estimate], models, camera: Camera, renderer: Rendere
 
 
 # ---------------------------------------------------------------- files in, files out
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm")
-
-
 def list_images(paths: Sequence[str | Path]) -> list[Path]:
     """Image files named by ``paths``: files as given, folders by their image files (sorted)."""
+    from finepose.data.io import IMAGE_SUFFIXES
+
     out: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():

@@ -240,6 +240,11 @@ def build_library(
     ``w_i = S^-1 (x_i - mu)``, bias ``-w_i . (x_i + mu) / 2``."""
     if not models:
         raise FineposeError("no models to build a library from")
+    from finepose.models.articulated import ArticulatedModel
+
+    moving = [m.name for m in models.values() if isinstance(m, ArticulatedModel)]
+    if moving:
+        raise FineposeError(f"articulated objects ({', '.join(moving)}) have no exemplar library yet: the library takes rigid models")
     import cv2
 
     from finepose.data.synth import _photos

@@ -95,8 +95,10 @@ def _apply(pose: Pose, x: np.ndarray) -> Pose:
     return Pose(Rotation.from_rotvec(x[:3]).as_matrix() @ pose.R, pose.t + x[3:6])
 
 
-def silhouette_iou_articulated(renderer, camera, model, pose, q, mask) -> float:
-    _, sil = articulated_contour(renderer, camera, model, pose, q, 16)
+def silhouette_iou_articulated(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose,
+                               q: Mapping[str, float], mask: np.ndarray) -> float:
+    """IoU of the articulated silhouette at (``pose``, ``q``) with an observed mask (H, W)."""
+    sil = render_articulated(renderer, camera, model, pose, q)[0].mask > 0
     union = np.logical_or(sil, mask).sum()
     return float(np.logical_and(sil, mask).sum() / union) if union else 0.0
 
