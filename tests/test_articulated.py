@@ -136,3 +136,26 @@ def test_synth_and_eval_with_articulated_objects(tmp_path, objects, renderer):
     assert m["joint_err_median"] < 20.0
     rigid = run_eval(EvalConfig(dataset=str(root), estimator="fine", oracle_mask=True, options={"articulate": False}))
     assert rigid.summary["metrics"]["joint_err_median"] == pytest.approx(20.0, abs=0.5)
+
+
+def test_refine_command_with_a_urdf(tmp_path, objects, renderer, camera):
+    import json
+    import subprocess
+    import sys
+
+    from finepose.data.io import write_image
+    from finepose.fine.articulated import render_articulated
+
+    m = objects["laptop"]
+    truth = viewpoint_to_pose(Viewpoint(200.0, 40.0, 0.0, 900.0), ray=camera.pixel_rays([[320.0, 240.0]])[0])
+    res, _ = render_articulated(renderer, camera, m, truth, {"hinge": 1.2}, rgb=True)
+    write_image(tmp_path / "img.png", res.rgb)
+    write_image(tmp_path / "mask.png", res.mask > 0)
+    (tmp_path / "cam.json").write_text(json.dumps(camera.to_dict()))
+    (tmp_path / "pose.json").write_text(json.dumps(truth.to_dict()))
+    r = subprocess.run([sys.executable, "-m", "finepose.cli", "refine", str(tmp_path / "img.png"), "--camera", str(tmp_path / "cam.json"),
+                        "--model", str(ROOT / "laptop" / "laptop.urdf"), "--pose", str(tmp_path / "pose.json"), "--mask",
+                        str(tmp_path / "mask.png"), "--joints", "hinge=0.9", "--out", str(tmp_path / "out")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    out = json.loads((tmp_path / "out" / "pose.json").read_text())
+    assert abs(out["joints"]["hinge"] - 1.2) < np.radians(3) and (tmp_path / "out" / "overlay.png").is_file()

@@ -247,6 +247,19 @@ def _parse_box(text: str | None) -> tuple[float, float, float, float] | None:
     return vals  # type: ignore[return-value]
 
 
+def _parse_joints(text: str | None) -> dict[str, float] | None:
+    if not text:
+        return None
+    out = {}
+    for item in text.split(","):
+        name, _, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise FineposeError(f"--joints must be NAME=VALUE,... (rad / mm), got {item!r}") from None
+    return out
+
+
 @app.command("refine")
 def refine_cmd(
     image: Path = typer.Argument(..., help="RGB image (PNG/JPEG; grey and RGBA are converted)."),
@@ -260,8 +273,10 @@ def refine_cmd(
     obj_id: Optional[int] = typer.Option(None, "--obj-id", help="Which model of a models folder."),
     scale: float = typer.Option(1.0, "--scale", help="Multiply mesh coordinates by this to get mm."),
     image_id: Optional[int] = typer.Option(None, "--image-id", help="Entry of a whole scene_camera.json."),
+    joints: Optional[str] = typer.Option(None, "--joints", help="Articulated (URDF) model: initial joint values NAME=VALUE,... (rad / mm)."),
 ) -> None:
-    """Refine an initial pose of one object in an image (contour features, PROSAC, LM-ICP)."""
+    """Refine an initial pose of one object in an image (contour features, PROSAC, LM-ICP); for a
+    URDF model, the joint values too."""
     import json as _json
 
     from finepose.data.io import atomic_path, read_camera, read_image, read_mask, read_pose, write_image
@@ -276,7 +291,8 @@ def refine_cmd(
     init = read_pose(pose)
     m = load_model(model, scale=scale, obj_id=obj_id)
     obs = read_mask(mask, cam) if mask is not None else None
-    est = refine(img, cam, m, init, mask=obs, box=_parse_box(box), features=features)
+    q0 = _parse_joints(joints)
+    est = refine(img, cam, m, init, mask=obs, box=_parse_box(box), features=features, init_joints=q0)
     if not est.ok:
         raise FineposeError(f"{image}: no pose: {est.failed}")
     result = {
@@ -284,7 +300,13 @@ def refine_cmd(
         "iterations": est.iterations, "time_s": est.time_s, "error_trace_px": est.error_trace,
         "init": init.to_dict(),
     }
-    overlay = draw_overlay(default_renderer(), cam, img, [(m, est.pose)])
+    drawn = m
+    if "joints" in est.extra:  # articulated: the joint values, and the model posed at them
+        result["joints"] = est.extra["joints"]
+        drawn = m.posed(est.extra["joints"])
+    elif q0:
+        raise FineposeError(f"--joints: {model} is not an articulated (URDF) model")
+    overlay = draw_overlay(default_renderer(), cam, img, [(drawn, est.pose)])
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
         (tmp / "pose.json").write_text(_json.dumps(result, indent=2) + "\n")
