@@ -325,7 +325,7 @@ def estimate_cmd(
     models: Optional[Path] = typer.Option(None, "--models", help="Models of the library's objects (default: where the library was built from)."),
     min_score: float = typer.Option(0.5, "--min-score", help="Drop detections scoring below this (0..1)."),
     per_object: int = typer.Option(3, "--per-object", help="Region proposals per library object."),
-    max_refine: int = typer.Option(10, "--max-refine", help="At most this many (region, object) pairs refined per image."),
+    max_refine: int = typer.Option(8, "--max-refine", help="At most this many (region, object) pairs refined per image."),
     features: str = typer.Option("none", "--features", help="Fine-alignment features: none, bhog, shape-context, chamfer, ensemble."),
     no_refine: bool = typer.Option(False, "--no-refine", help="Nearest-exemplar poses, without fine alignment."),
     image_id: Optional[int] = typer.Option(None, "--image-id", help="Entry of a whole scene_camera.json."),
