@@ -204,6 +204,7 @@ def refine_articulated(
     rigid_rounds: int = 0,
     restart_below: float = 0.95,
     restart_deg: float = 20.0,
+    segment_rounds: int = 2,
 ) -> Estimate:
     """Recover the pose and joint values of an articulated ``model`` in ``image`` from an initial
     pose and configuration (default: every joint at 0 or mid-range).
@@ -254,5 +255,18 @@ def refine_articulated(
                 est = _align(image, camera, model, init_pose, q, *args)
                 if est.ok and est.score > best.score:
                     best = est
+    if mask is None and best.ok and segment_rounds > 1:
+        # Cut the object out again with the refined silhouette as the seed, and align once more.
+        try:
+            posed = model.posed(best.extra["joints"])
+            obs = segment_object(image, camera, posed, best.pose, renderer, bx)
+            renderer.forget(posed)
+            ev2 = gather_evidence(obs, bx, n_points)
+            again = _align(image, camera, model, best.pose, best.extra["joints"], ev2, renderer, n_points, rounds,
+                           init_uncertainty, joints, huber_px, 0, t0)
+            if again.ok:
+                best = again
+        except FineposeError:
+            pass
     best.time_s = time.perf_counter() - t0
     return best
