@@ -180,11 +180,13 @@ def full_sphere(views: str) -> bool:
     return views.endswith("-full")
 
 
-def _fit_gmm(samples: np.ndarray, k: int, seed: int) -> dict[str, np.ndarray]:
+def fit_gmm(samples: np.ndarray, k: int, seed: int, reg_covar: float = 1.0, samples_per_component: int = 20) -> dict[str, np.ndarray]:
+    """A full-covariance GMM of ``samples`` (N, D) as a dict (``weights``, ``means``,
+    ``covariances``), with at most one component per ``samples_per_component`` samples."""
     from sklearn.mixture import GaussianMixture
 
-    k = int(min(k, max(1, len(samples) // 20)))
-    g = GaussianMixture(n_components=k, covariance_type="full", reg_covar=1.0, random_state=seed, max_iter=100).fit(samples)
+    k = int(min(k, max(1, len(samples) // samples_per_component)))
+    g = GaussianMixture(n_components=k, covariance_type="full", reg_covar=reg_covar, random_state=seed, max_iter=100).fit(samples)
     return {"weights": g.weights_, "means": g.means_, "covariances": g.covariances_}
 
 
@@ -283,7 +285,7 @@ def build_library(
             rows["offset"].append((origin - centre) / side)
             obj_px.append(res.rgb[mask][:: max(1, mask.sum() // 400)])
         if m.has_color and obj_px:
-            colors[int(obj_id)] = _fit_gmm(lab_colors(np.concatenate(obj_px)), 5, seed)
+            colors[int(obj_id)] = fit_gmm(lab_colors(np.concatenate(obj_px)), 5, seed)
         if on_object is not None:
             on_object(int(obj_id))
     if not rows["hog"]:
@@ -295,7 +297,7 @@ def build_library(
     S = np.cov((pool - mu).T) + 0.01 * np.eye(pool.shape[1])
     W = np.linalg.solve(S, (X - mu).T).T
     b = -0.5 * np.einsum("ij,ij->i", W, X + mu)
-    bg = _fit_gmm(lab_colors(np.concatenate([p.reshape(-1, 3)[::37] for p in _photos()])), 8, seed)
+    bg = fit_gmm(lab_colors(np.concatenate([p.reshape(-1, 3)[::37] for p in _photos()])), 8, seed)
     return Library(
         obj_ids=np.array(rows["obj_ids"], np.int32), azimuth_deg=np.array(rows["az"]), elevation_deg=np.array(rows["el"]),
         hog=X.astype(np.float32), hog_sil=np.stack(rows["hog_sil"]).astype(np.float32),

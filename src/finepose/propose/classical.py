@@ -16,8 +16,9 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from finepose.coarse.library import Library, gmm_log_likelihood, lab_colors
+from finepose.coarse.library import Library, fit_gmm, gmm_log_likelihood
 from finepose.errors import FineposeError
+from finepose.evaluate.metrics import box_iou
 from finepose.geometry.camera import Camera
 from finepose.propose.proposal import Proposal, mask_box, mask_iou
 
@@ -96,14 +97,9 @@ def slic_superpixels(image: np.ndarray, region_px: int = 16, ruler: float = 10.0
 def image_background_gmm(sp: Superpixels, n_components: int = 8, seed: int = 0) -> dict[str, np.ndarray]:
     """A colour GMM (Lab) of the whole image's superpixels, weighted by area: since the objects
     cover a small part of it, it is a background model adapted to this image's scene and light."""
-    from sklearn.mixture import GaussianMixture
-
     # Area weighting by repetition (scikit-learn's GMM takes no sample weights).
     reps = np.maximum(1, np.round(sp.area_px / max(np.median(sp.area_px), 1.0))).astype(int)
-    X = np.repeat(sp.lab_mean, reps, axis=0)
-    k = int(min(n_components, max(1, len(sp) // 10)))
-    g = GaussianMixture(k, covariance_type="full", reg_covar=4.0, random_state=seed, max_iter=100).fit(X)
-    return {"weights": g.weights_, "means": g.means_, "covariances": g.covariances_}
+    return fit_gmm(np.repeat(sp.lab_mean, reps, axis=0), n_components, seed, reg_covar=4.0, samples_per_component=10)
 
 
 def object_unaries(sp: Superpixels, library: Library, obj_ids: Sequence[int], background: Mapping[str, np.ndarray],
@@ -155,8 +151,6 @@ def candidate_windows(llr: np.ndarray, sides_px: Sequence[int], top_n: int = 2, 
     synthetic images: the best of 3 windows reaches box IoU >= 0.3 with the true box for 56% / 86% of
     objects instead of 32% / 79%.)"""
     import cv2
-
-    from finepose.evaluate.metrics import box_iou
 
     H, W = llr.shape
     I = cv2.integral(np.tanh(llr.astype(np.float64) / 2.0))
@@ -224,6 +218,19 @@ def grabcut_region(image: np.ndarray, box: Sequence[float], prior: np.ndarray, i
     return _main_component(out, (x + w / 2.0, y + h / 2.0))
 
 
+def _window_mask(image: np.ndarray, llr_map: np.ndarray, box: tuple[float, float, float, float], min_area_px: int,
+                 grabcut: bool) -> np.ndarray:
+    """A window's positive-evidence superpixels (the connected part at its centre), re-cut by
+    GrabCut when asked and large enough."""
+    x, y, w, h = (int(v) for v in box)
+    mask = np.zeros(llr_map.shape, bool)
+    mask[y:y + h, x:x + w] = llr_map[y:y + h, x:x + w] > 0
+    mask = _main_component(mask, (x + w / 2.0, y + h / 2.0))
+    if grabcut and mask.sum() >= min_area_px:
+        mask = _recut(image, mask)
+    return mask
+
+
 def _recut(image: np.ndarray, seed_mask: np.ndarray, pad_frac: float = 0.25, agree_iou: float = 0.4) -> np.ndarray:
     """GrabCut seeded by ``seed_mask`` inside its box widened by ``pad_frac`` of its side; the seed
     itself where the cut disagrees with it (IoU <= ``agree_iou``: GrabCut lost the object)."""
@@ -273,7 +280,7 @@ def propose_regions(
     is kept where it agrees with the seed (IoU > 0.4). (Measured, best of 3 windows per object: mask
     IoU with the true visible mask > 0.85 for 61% of objects on synthetic scenes and 11% on LM-O
     with the re-cut, 36% / 1% with the superpixel mask alone; GrabCut seeded by the window's
-        colour evidence alone: 61% / 10%, but with many empty cuts on LM-O, mean IoU 0.17 against
+    colour evidence alone: 61% / 10%, but with many empty cuts on LM-O, mean IoU 0.17 against
     0.41.) Proposals of different objects covering the same pixels (mask IoU >= ``merge_iou``) are
     merged into one with all of them as candidates. Returns proposals best first; every
     candidate list is sorted by the mean log-likelihood ratio inside the mask.
@@ -288,7 +295,8 @@ def propose_regions(
     H, W = image.shape[:2]
     sp = slic_superpixels(image, region_px or max(8, int(round(min(H, W) / 30))))
     bg = image_background_gmm(sp, seed=seed)
-    U = object_unaries(sp, library, colored, bg)
+    # One evidence map per object with colours, one shared by all objects without.
+    maps = dict(zip(colored, object_unaries(sp, library, colored, bg)))
     if plain:
         # Objects without colours (CAD models): whatever the scene's few dominant colours explain
         # badly stands out (measured on synthetic scenes of plain-coloured objects: superpixel AUC
@@ -296,19 +304,20 @@ def propose_regions(
         nll = -gmm_log_likelihood(image_background_gmm(sp, n_components=3, seed=seed), sp.lab_mean)
         spread = np.median(np.abs(nll - np.median(nll))) + 1e-6
         generic = np.clip((nll - np.median(nll)) / spread - 2.0, -LLR_CLIP, LLR_CLIP)
-        U = np.vstack([U, np.repeat(generic[None], len(plain), axis=0)])
-    objs = colored + plain
+        maps.update({o: generic for o in plain})
+    painted: dict[int, np.ndarray] = {}
+    cut: dict[tuple, np.ndarray] = {}  # (evidence map, window) -> mask: objects sharing a map share windows
     raw: list[Proposal] = []
-    for i, o in enumerate(objs):
-        llr_map = sp.paint(U[i])
+    for o in colored + plain:
+        key = id(maps[o])
+        if key not in painted:
+            painted[key] = sp.paint(maps[o])
+        llr_map = painted[key]
         sides = object_sides_px(camera, float(diameters_mm[o]), depth_range_mm, n_scales=7)
         for box, score in candidate_windows(llr_map, sides, top_n=per_object):
-            x, y, w, h = (int(v) for v in box)
-            mask = np.zeros(llr_map.shape, bool)
-            mask[y:y + h, x:x + w] = llr_map[y:y + h, x:x + w] > 0
-            mask = _main_component(mask, (x + w / 2.0, y + h / 2.0))
-            if grabcut and mask.sum() >= min_area_px:
-                mask = _recut(image, mask)
+            if (key, box) not in cut:
+                cut[key, box] = _window_mask(image, llr_map, box, min_area_px, grabcut)
+            mask = cut[key, box]
             if mask.sum() < min_area_px:
                 continue
             raw.append(Proposal(mask, mask_box(mask), score, [(o, float(llr_map[mask].mean()))]))
@@ -316,7 +325,7 @@ def propose_regions(
     merged: list[Proposal] = []
     for p in raw:
         for q in merged:
-            if mask_iou(p.mask, q.mask) >= merge_iou:
+            if box_iou(p.box, q.box) > 0 and mask_iou(p.mask, q.mask) >= merge_iou:
                 if p.obj_ids[0] not in q.obj_ids:
                     q.candidates.append(p.candidates[0])
                 break
@@ -327,5 +336,5 @@ def propose_regions(
         # Re-rank the candidates on the final mask's pixels.
         inside = np.bincount(labels[q.mask], minlength=len(sp)).astype(float)
         inside /= inside.sum()
-        q.candidates = sorted(((o, float(U[objs.index(o)] @ inside)) for o in q.obj_ids), key=lambda c: -c[1])
+        q.candidates = sorted(((o, float(maps[o] @ inside)) for o in q.obj_ids), key=lambda c: -c[1])
     return merged
