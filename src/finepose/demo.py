@@ -128,12 +128,10 @@ def _synthetic_scene(models: dict[int, ObjectModel], seed: int):
 
 def _report(scene: str, image: np.ndarray, camera: Camera, truths: list[tuple[int, Pose, float]], ests: list[Estimate],
             models: dict[int, ObjectModel], time_s: float, overlay: str) -> SceneReport:
-    from finepose.evaluate.bench import match_estimates
+    from finepose.evaluate.bench import match_estimates, projected_box
 
     def box(m: ObjectModel, p: Pose):
-        uv = M.project_points(p.apply(m.eval_points(2000)), camera.K)
-        lo, hi = uv.min(axis=0), uv.max(axis=0)
-        return [float(lo[0]), float(lo[1]), float(hi[0] - lo[0]), float(hi[1] - lo[1])]
+        return projected_box(p, camera.K, m.eval_points(2000))
 
     targets = [(o, box(models[o], p)) for o, p, _ in truths]
     matched, _ = match_estimates(targets, ests, [box(models[e.obj_id], e.pose) for e in ests])

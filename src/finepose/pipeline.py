@@ -104,10 +104,10 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
                                     per_object=opt.per_object, depth_range_mm=opt.depth_range_mm)
     found: list[Estimate] = []
     for p, o, hyps in _pairs(proposals, library, image, camera, models, opt):
-        extra = {"proposal_score": p.score, "exemplar": hyps[0].exemplar, "roll_deg": hyps[0].roll_deg}
         if not opt.refine:
             h = hyps[0]
-            found.append(Estimate(o, h.pose, score=p.score, coarse_pose=h.pose, box=p.box, extra=extra))
+            found.append(Estimate(o, h.pose, score=p.score, coarse_pose=h.pose, box=p.box,
+                                  extra={"proposal_score": p.score, "exemplar": h.exemplar, "roll_deg": h.roll_deg}))
             continue
         proxy = models[o].proxy()
         screened = sorted(hyps, key=lambda h: -silhouette_iou(renderer, camera, proxy, h.pose, p.mask))
@@ -126,13 +126,13 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
         est.coarse_pose = won.pose
         # The detection score: the outline's fit and the shading inside it (see PipelineOptions).
         shade = shading_agreement(renderer, camera, models[o].proxy(), est.pose, image)
-        est.extra.update(fit_score=est.score, shading=shade)
+        est.extra.update(fit_score=est.score, shading=shade, proposal_score=p.score, exemplar=won.exemplar, roll_deg=won.roll_deg)
         est.score = 0.5 * (est.score + max(shade, 0.0))
-        est.extra.update(extra, exemplar=won.exemplar, roll_deg=won.roll_deg)
         found.append(est)
-    kept = _suppress(found, models, camera, renderer, opt)
-    kept = [e for e in kept if e.score >= opt.min_score]
-    _depth_order(kept, models, camera, renderer)
+    kept, sils = _suppress(found, models, camera, renderer, opt)
+    keep = [i for i, e in enumerate(kept) if e.score >= opt.min_score]
+    kept = [kept[i] for i in keep]
+    _depth_order(kept, [sils[i] for i in keep], models, camera, renderer)
     elapsed = time.perf_counter() - t0
     for e in kept:
         e.time_s = elapsed / max(len(kept), 1)
@@ -163,8 +163,10 @@ def _pairs(proposals, library, image, camera, models, opt: PipelineOptions):
                 return
 
 
-def _suppress(found: list[Estimate], models, camera: Camera, renderer: Renderer, opt: PipelineOptions) -> list[Estimate]:
-    """Greedy non-maximum suppression by score over rendered silhouettes (any objects)."""
+def _suppress(found: list[Estimate], models, camera: Camera, renderer: Renderer,
+              opt: PipelineOptions) -> tuple[list[Estimate], list[np.ndarray]]:
+    """Greedy non-maximum suppression by score over rendered silhouettes (any objects): the kept
+    estimates and their silhouettes (H, W)."""
     kept: list[Estimate] = []
     sils: list[np.ndarray] = []
     for e in sorted(found, key=lambda e: -e.score):
@@ -174,15 +176,15 @@ def _suppress(found: list[Estimate], models, camera: Camera, renderer: Renderer,
         if all(mask_iou(sil, s) < opt.nms_iou for s in sils):
             kept.append(e)
             sils.append(sil)
-    return kept
+    return kept, sils
 
 
-def _depth_order(ests: list[Estimate], models, camera: Camera, renderer: Renderer) -> None:
-    """Each estimate's visible mask and box, the share of it hidden and who is in front of whom."""
+def _depth_order(ests: list[Estimate], alone: list[np.ndarray], models, camera: Camera, renderer: Renderer) -> None:
+    """Each estimate's visible mask and box, the share of its silhouette (``alone``, H x W each)
+    hidden, and who is in front of whom."""
     if not ests:
         return
     res = renderer.render(camera, [(models[e.obj_id], e.pose) for e in ests])
-    alone = [renderer.render_mask(camera, models[e.obj_id], e.pose) > 0 for e in ests]
     for i, e in enumerate(ests):
         vis = res.mask == i + 1
         hidden = alone[i] & ~vis
@@ -254,8 +256,8 @@ def estimate_images(
     index) for all. Every file is written atomically; an unreadable image or one of the wrong size
     stops the run before any work on it, with the file named."""
     from finepose.data.bop import BopResult, write_results_csv
-    from finepose.data.io import read_image, write_image
-    from finepose.data.poses import estimates_record, write_poses_json
+    from finepose.data.io import read_image, write_image, write_json
+    from finepose.data.poses import estimates_record
     from finepose.render.overlay import draw_overlay
 
     out = Path(out)
@@ -276,7 +278,7 @@ def estimate_images(
             stem = f"{stem}_{stems[stem]}"
         d = out / stem
         d.mkdir(parents=True, exist_ok=True)
-        write_poses_json(d / "poses.json", estimates_record(str(path), camera, ests, library.names, dt))
+        write_json(d / "poses.json", estimates_record(str(path), camera, ests, library.names, dt))
         write_image(d / "overlay.png", draw_overlay(renderer, camera, image, [(models[e.obj_id], e.pose) for e in ests]))
         rows += [BopResult(0, k, e.obj_id, float(e.score), e.pose, dt) for e in ests]
         res = ImageResult(path, d, ests, dt)

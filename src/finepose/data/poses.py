@@ -13,7 +13,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from finepose.data.io import read_json, write_json
+from finepose.data.io import read_json
 from finepose.errors import FineposeError
 from finepose.estimate import Estimate
 from finepose.geometry.camera import Camera
@@ -55,10 +55,6 @@ def estimates_record(image: str, camera: Camera, estimates: Sequence[Estimate], 
         })
     return {"format": POSES_FORMAT, "version": 1, "image": image, "width": camera.width, "height": camera.height,
             "K": camera.K.reshape(-1).tolist(), "time_s": time_s, "objects": objs}
-
-
-def write_poses_json(path: str | Path, record: Mapping[str, Any]) -> None:
-    write_json(path, record)
 
 
 def read_poses_json(path: str | Path) -> list[tuple[int, Pose, float]]:

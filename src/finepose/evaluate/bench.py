@@ -22,7 +22,6 @@ from finepose.estimate import Estimate
 from finepose.evaluate import metrics as M
 from finepose.evaluate.estimators import TIERS, TargetInput, get_estimator_class
 from finepose.geometry.pose import Pose
-from finepose.models.object_model import ObjectModel
 
 
 @dataclass
@@ -147,7 +146,9 @@ def _state(cfg: EvalConfig) -> _WorkerState:
     return _STATE[k]
 
 
-def _projected_box(model: ObjectModel, pose: Pose, K: np.ndarray, points: np.ndarray) -> list[float] | None:
+def projected_box(pose: Pose, K: np.ndarray, points: np.ndarray) -> list[float] | None:
+    """BOP box ``[x, y, w, h]`` of model ``points`` (N, 3) projected at ``pose``; None when any lies
+    behind the camera."""
     p = pose.apply(points)
     if (p[:, 2] <= 1.0).any():
         return None
@@ -258,9 +259,9 @@ def match_estimates(targets: list[tuple[int, list[float] | None]], ests: list[Es
 
 def _match_full(st: _WorkerState, im: BopImage, targets: list, ests: list[Estimate]) -> tuple[list[Estimate | None], int]:
     K = im.camera.K
-    gts = [(g.obj_id, _projected_box(st.models[g.obj_id], g.pose, K, st.points[g.obj_id])) for g in targets]
+    gts = [(g.obj_id, projected_box(g.pose, K, st.points[g.obj_id])) for g in targets]
     # Like with like: the projected box of the whole model at the estimated and at the true pose.
-    boxes = [_projected_box(st.models[e.obj_id], e.pose, K, st.points[e.obj_id]) if e.ok else None for e in ests]
+    boxes = [projected_box(e.pose, K, st.points[e.obj_id]) if e.ok else None for e in ests]
     return match_estimates(gts, ests, boxes)
 
 

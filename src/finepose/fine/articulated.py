@@ -18,6 +18,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from finepose.errors import FineposeError
@@ -53,8 +54,8 @@ class LinkContour:
 
 
 def articulated_contour(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping[str, float],
-                        n_points: int = 200) -> tuple[LinkContour, np.ndarray]:
-    """The contour at (``pose``, ``q``) and the silhouette mask (H, W) bool."""
+                        n_points: int = 200) -> LinkContour:
+    """The silhouette contour at (``pose``, ``q``)."""
     res, names = render_articulated(renderer, camera, model, pose, q)
     sil = res.mask > 0
     if not sil.any():
@@ -78,7 +79,7 @@ def articulated_contour(renderer: Renderer, camera: Camera, model: ArticulatedMo
     lf = np.rint(lf).astype(int)
     x, y = pts[:, 0], pts[:, 1]
     outside = (x < 0.5) | (y < 0.5) | (x > camera.width - 0.5) | (y > camera.height - 0.5)
-    return LinkContour(pts, tangent_angles(pts, 2), lf, p3, outside), sil
+    return LinkContour(pts, tangent_angles(pts, 2), lf, p3, outside)
 
 
 def _project(camera: Camera, pose: Pose, model: ArticulatedModel, q: np.ndarray, link: np.ndarray, p_link: np.ndarray) -> np.ndarray:
@@ -127,7 +128,7 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
     for rnd in range(rounds):
         free = joints and rnd >= rigid_rounds
         try:
-            c, _sil = articulated_contour(renderer, camera, model, pose, model.q_dict(qv), n_points)
+            c = articulated_contour(renderer, camera, model, pose, model.q_dict(qv), n_points)
         except FineposeError:
             break
         span = max(np.ptp(c.points[:, 0]), np.ptp(c.points[:, 1]))
@@ -139,8 +140,6 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
         m_tgt = dense.points[mi[mi >= 0]]
         m_nrm = dense.normals[mi[mi >= 0]]
         # Image -> model: each observed point to its nearest model contour point.
-        from scipy.spatial import cKDTree
-
         tree = cKDTree(np.column_stack([c.points, 8.0 * np.cos(c.tangents), 8.0 * np.sin(c.tangents)]))
         dd, jj = tree.query(np.column_stack([img_pts, 8.0 * np.cos(img_ang), 8.0 * np.sin(img_ang)]), distance_upper_bound=gate)
         keep = np.isfinite(dd)

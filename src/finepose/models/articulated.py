@@ -108,36 +108,30 @@ class ArticulatedModel:
                 T[link] = T[j.parent] @ j.origin @ j.motion(q[j.name])
         return T
 
-    def posed(self, q: Mapping[str, float]) -> ObjectModel:
-        """One rigid mesh of the whole object at ``q`` (model frame, mm), with its links' colours."""
-        T = self.link_transforms(q)
-        verts, faces, normals, colors = [], [], [], []
-        n = 0
-        colored = all(self.link_models[lk].vertex_colors is not None for lk in self.links if lk in self.link_models)
-        for lk in self.links:
-            m = self.link_models.get(lk)
-            if m is None:
-                continue
-            R, t = T[lk][:3, :3], T[lk][:3, 3]
-            verts.append(m.vertices @ R.T + t)
-            normals.append(m.vertex_normals @ R.T)
-            faces.append(m.faces + n)
-            if colored:
-                colors.append(m.vertex_colors)
-            n += len(m.vertices)
-        return ObjectModel(obj_id=self.obj_id, name=self.name, vertices=np.vstack(verts).astype(np.float32),
-                           faces=np.vstack(faces), vertex_normals=np.vstack(normals).astype(np.float32),
-                           vertex_colors=np.vstack(colors).astype(np.float32) if colored else None)
-
     def posed_links(self, q: Mapping[str, float]) -> list[tuple[str, ObjectModel, np.ndarray]]:
         """(link name, link model, link-to-model 4x4) for every link with geometry."""
         T = self.link_transforms(q)
         return [(lk, self.link_models[lk], T[lk]) for lk in self.links if lk in self.link_models]
 
+    def posed(self, q: Mapping[str, float]) -> ObjectModel:
+        """One rigid mesh of the whole object at ``q`` (model frame, mm), with its links' colours."""
+        parts = self.posed_links(q)
+        offsets = np.cumsum([0] + [len(m.vertices) for _, m, _ in parts[:-1]])
+        colored = all(m.vertex_colors is not None for _, m, _ in parts)
+        return ObjectModel(
+            obj_id=self.obj_id, name=self.name, vertices=self._stack(parts).astype(np.float32),
+            faces=np.vstack([m.faces + k for (_, m, _), k in zip(parts, offsets)]),
+            vertex_normals=np.vstack([m.vertex_normals @ T[:3, :3].T for _, m, T in parts]).astype(np.float32),
+            vertex_colors=np.vstack([m.vertex_colors for _, m, _ in parts]).astype(np.float32) if colored else None)
+
+    @staticmethod
+    def _stack(parts) -> np.ndarray:
+        return np.vstack([m.vertices @ T[:3, :3].T + T[:3, 3] for _, m, T in parts])
+
     def vertices(self, q: Mapping[str, float]) -> np.ndarray:
         """All link vertices in the model frame at ``q`` (V, 3), mm, in the same order for every
         configuration (so the pose metrics can pair them)."""
-        return self.posed(q).vertices.astype(np.float64)
+        return self._stack(self.posed_links(q)).astype(np.float64)
 
     def diameter_at(self, q: Mapping[str, float] | None = None) -> float:
         """The diameter (mm) at configuration ``q`` (default: :meth:`default_q`)."""
