@@ -10,6 +10,7 @@ from finepose import FineposeError
 from finepose.data.poses import mask_to_rle, read_poses_json, rle_to_mask
 from finepose.evaluate import metrics as M
 from finepose.pipeline import find_objects, list_images
+from finepose.propose import mask_box
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +29,7 @@ def test_find_objects_on_a_rendered_scene(found, scene, lmo_models):
         assert M.translation_error_mm(e.pose.t, truth.t) < 0.05 * truth.t[2]
         assert 0.5 <= e.score <= 1.0 and e.coarse_pose is not None
         # The visible mask is the rendered one and the two objects do not overlap here.
-        assert M.box_iou(e.box, e.box) == 1.0
+        assert M.box_iou(e.box, mask_box(masks[e.obj_id])) > 0.8  # the visible box, near the true one
         inter = np.logical_and(e.extra["mask"], masks[e.obj_id]).sum()
         assert inter / np.logical_or(e.extra["mask"], masks[e.obj_id]).sum() > 0.8
         assert e.extra["hidden_fraction"] < 0.05 and e.extra["behind"] == [] and e.extra["in_front_of"] == []
