@@ -571,6 +571,74 @@ def library_build_cmd(
     out_console.print(f"wrote {out}: {len(ms)} objects, {len(lib)} exemplars ({views}), {dt:.1f} s ({dt / len(ms):.1f} s per object)")
 
 
+# ---------------------------------------------------------------- CNN proposals
+def _need_torch() -> None:
+    try:
+        import torch  # noqa: F401
+        import torchvision  # noqa: F401
+    except ImportError:
+        raise FineposeError("the CNN commands need torch and torchvision: pip install 'finepose[cnn]'") from None
+
+
+@app.command("train-seg")
+def train_seg_cmd(
+    dataset: Path = typer.Argument(..., help="BOP folder with mask_visib/ (e.g. from finepose synth) or a VOC 2012 / SBD folder."),
+    out: Path = typer.Option(..., "--out", help="Checkpoint to write (.pt); an unfinished one there is resumed."),
+    variant: str = typer.Option("deconv", "--variant", help="deconv, vkn-hole or vkn-hole-skip."),
+    backbone: str = typer.Option("resnet18", "--backbone", help="vgg16 (the thesis), resnet18 or mobilenet_v3."),
+    split: Optional[str] = typer.Option(None, "--split", help="Split folder or image list (default: train, else test)."),
+    epochs: float = typer.Option(1.0, "--epochs", help="Passes over the data (unless --iterations)."),
+    iterations: Optional[int] = typer.Option(None, "--iterations", help="Total SGD iterations."),
+    lr: float = typer.Option(0.001, "--lr", help="Base learning rate (thesis: 0.001)."),
+    lr_step: int = typer.Option(2000, "--lr-step", help="Divide the lr by 10 every this many iterations."),
+    warmup: int = typer.Option(0, "--warmup", help="Iterations of linear lr warm-up from lr/10."),
+    batch_size: int = typer.Option(2, "--batch-size", help="Images per batch."),
+    rois_per_image: int = typer.Option(128, "--rois-per-image", help="RoIs sampled per image."),
+    min_side_px: int = typer.Option(480, "--min-side-px", help="Images are scaled to this short side."),
+    max_side_px: int = typer.Option(640, "--max-side-px", help="... and at most this long side."),
+    hflip: bool = typer.Option(False, "--hflip", help="Random horizontal flips (off: mirrored objects do not exist)."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads for torch."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the weights, sample order and augmentation."),
+    init_weights: Optional[Path] = typer.Option(None, "--init-weights", help="Backbone weights from a local torchvision state dict."),
+    time_budget_min: Optional[float] = typer.Option(None, "--time-budget-min", help="Stop (resumable) after this many minutes."),
+    keep_every: Optional[int] = typer.Option(None, "--keep-every", help="Also keep <out>.itNNNNN.pt every this many iterations."),
+    restart: bool = typer.Option(False, "--restart", help="Start afresh even if --out holds an unfinished checkpoint."),
+) -> None:
+    """Train a CNN region-proposal network; writes the checkpoint, a loss-curve PNG and a summary JSON."""
+    _need_torch()
+    import time
+
+    from finepose.cnn.datasets import open_dataset
+    from finepose.cnn.train import TrainConfig, plot_losses, train_seg
+    from finepose.data.io import write_json
+
+    cfg = TrainConfig(variant=variant, backbone=backbone, epochs=epochs, iterations=iterations, batch_size=batch_size,
+                      rois_per_image=rois_per_image, lr=lr, lr_step=lr_step, warmup=warmup, min_side_px=min_side_px,
+                      max_side_px=max_side_px, hflip=hflip, seed=seed, device=device, threads=threads,
+                      time_budget_min=time_budget_min, keep_every=keep_every)
+    ds = open_dataset(dataset, split, require_masks=True)
+    t0 = time.perf_counter()
+    with _progress() as prog:
+        task = prog.add_task(f"train {variant}/{backbone}", total=cfg.total_iterations(len(ds)))
+
+        def step(it: int, total: int, rec: dict) -> None:
+            prog.update(task, completed=it, description=f"train {variant}/{backbone} loss {rec['loss']:.3f}")
+
+        ck = train_seg(ds, out, cfg, init_weights=init_weights, restart=restart, on_iteration=step)
+    dt = time.perf_counter() - t0
+    curve = out.with_suffix(".loss.png")
+    if ck.losses:
+        plot_losses(ck.losses, curve, title=f"{variant} / {backbone}, {len(ds)} images")
+    tail = ck.losses[-100:]
+    summary = {"dataset": str(dataset), "images": len(ds), "classes": ck.spec.class_names, "iterations": ck.iteration,
+               "complete": ck.complete, "this_run_s": round(dt, 1), "config": ck.train_config,
+               "final_losses_mean_last_100": {k: round(sum(r[k] for r in tail) / len(tail), 4) for k in tail[0]} if tail else {}}
+    write_json(out.with_suffix(".train.json"), summary)
+    state = "done" if ck.complete else "stopped (resume with the same command)"
+    out_console.print(f"{state}: {out} at iteration {ck.iteration}; {curve}, {out.with_suffix('.train.json')} ({dt:.0f} s)")
+
+
 def main() -> None:
     """Entry point of the ``finepose`` console script: bad input ends in one line, exit code 2."""
     try:
