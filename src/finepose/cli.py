@@ -316,6 +316,23 @@ def refine_cmd(
 
 
 # ---------------------------------------------------------------- estimate
+def _cnn_proposer(proposals: str, weights: Optional[Path], crf: bool, device: str, obj_ids, where: str):
+    """None for the classical proposals, else the CNN's proposals of the library's objects."""
+    if proposals == "classical":
+        if weights is not None:
+            raise FineposeError("--weights is for --proposals cnn")
+        return None
+    if proposals != "cnn":
+        raise FineposeError(f"--proposals must be classical or cnn, got {proposals!r}")
+    _need_torch()
+    from finepose.cnn import Segmenter, shipped_weights
+    from finepose.cnn.crf import CrfParams
+
+    seg = Segmenter(weights if weights is not None else shipped_weights(), device=device, crf=CrfParams() if crf else None)
+    seg.check_objects(obj_ids, where)
+    return lambda image: seg.proposals(image, obj_ids)
+
+
 @app.command("estimate")
 def estimate_cmd(
     images: list[Path] = typer.Argument(..., help="RGB images or folders of them (PNG/JPEG; grey and RGBA are converted)."),
@@ -329,6 +346,10 @@ def estimate_cmd(
     features: str = typer.Option("none", "--features", help="Fine-alignment features: none, bhog, shape-context, chamfer, ensemble."),
     no_refine: bool = typer.Option(False, "--no-refine", help="Nearest-exemplar poses, without fine alignment."),
     image_id: Optional[int] = typer.Option(None, "--image-id", help="Entry of a whole scene_camera.json."),
+    proposals: str = typer.Option("classical", "--proposals", help="Region proposals: classical (colour superpixels + GrabCut) or cnn (--weights)."),
+    weights: Optional[Path] = typer.Option(None, "--weights", help="CNN checkpoint for --proposals cnn (default: the shipped LM-O network)."),
+    crf: bool = typer.Option(False, "--crf", help="Dense CRF on the CNN's masks."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda, for the CNN."),
 ) -> None:
     """Find the library's objects in images: identity, visible mask and 6-DoF pose of each."""
     from finepose.coarse.library import Library
@@ -341,6 +362,7 @@ def estimate_cmd(
     ms = lib.load_models(models)
     opts = PipelineOptions(per_object=per_object, max_refine=max_refine, features=features, refine=not no_refine,
                            min_score=min_score)
+    proposer = _cnn_proposer(proposals, weights, crf, device, lib.object_ids, str(library))
     t = Table(title=f"finepose estimate: {len(files)} image(s), {len(ms)} objects in the library")
     for col in ("image", "object", "score", "t (mm)", "hidden", "time s"):
         t.add_column(col)
@@ -355,7 +377,7 @@ def estimate_cmd(
                           ", ".join(f"{v:.0f}" for v in e.pose.t), f"{e.extra.get('hidden_fraction', 0):.0%}", f"{res.time_s:.2f}")
             prog.advance(task)
 
-        estimate_images(files, cam, lib, ms, out, opts, on_image=shown)
+        estimate_images(files, cam, lib, ms, out, opts, on_image=shown, proposer=proposer)
     out_console.print(t)
     out_console.print(f"wrote {out}/<image>/poses.json and overlay.png for {len(files)} image(s), and {out}/results.csv")
 
@@ -637,6 +659,192 @@ def train_seg_cmd(
     write_json(out.with_suffix(".train.json"), summary)
     state = "done" if ck.complete else "stopped (resume with the same command)"
     out_console.print(f"{state}: {out} at iteration {ck.iteration}; {curve}, {out.with_suffix('.train.json')} ({dt:.0f} s)")
+
+
+def _crf_option(crf: bool, crf_params: Optional[Path]):
+    from finepose.cnn.crf import CrfParams
+
+    if crf_params is not None:
+        from finepose.data.io import read_json
+
+        return CrfParams.from_dict(read_json(crf_params, "CRF parameters file").get("crf", {}))
+    return CrfParams() if crf else None
+
+
+@app.command("segment")
+def segment_cmd(
+    images: list[Path] = typer.Argument(..., help="RGB images or folders of them."),
+    weights: Path = typer.Option(..., "--weights", help="Checkpoint from finepose train-seg."),
+    out: Path = typer.Option(..., "--out", help="Output folder: <image>/masks/*.png, <image>/instances.json, <image>/overlay.png."),
+    crf: bool = typer.Option(False, "--crf", help="Refine the masks with the dense CRF (default settings)."),
+    crf_params: Optional[Path] = typer.Option(None, "--crf-params", help="CRF settings JSON from finepose crf-tune (implies --crf)."),
+    score_threshold: float = typer.Option(0.5, "--score-threshold", help="Drop detections below this confidence."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+) -> None:
+    """Instance masks of the network's classes in images, with an overlay per image."""
+    _need_torch()
+    from finepose.cnn.infer import Segmenter, draw_instances
+    from finepose.data.bop import write_mask_png
+    from finepose.data.io import atomic_path, read_image, write_image, write_json
+    from finepose.pipeline import list_images
+
+    files = list_images(images)
+    for f in files:
+        read_image(f)
+    seg = Segmenter(weights, device=device, score_threshold=score_threshold, crf=_crf_option(crf, crf_params))
+    t = Table(title=f"finepose segment: {len(files)} image(s), {seg.spec.variant}/{seg.spec.backbone}")
+    for col in ("image", "class", "score", "box", "area px", "time s"):
+        t.add_column(col)
+    with _progress() as prog:
+        task = prog.add_task("images", total=len(files))
+        for f in files:
+            import time
+
+            image = read_image(f)
+            t0 = time.perf_counter()
+            inst = seg.segment(image)
+            dt = time.perf_counter() - t0
+            with atomic_path(out / f.stem) as d:
+                (d / "masks").mkdir(parents=True)
+                rows = []
+                for k, i in enumerate(inst):
+                    write_mask_png(d / "masks" / f"{k:03d}_{i.name}.png", i.mask)
+                    rows.append({"class": i.name, "obj_id": i.obj_id, "score": round(i.score, 4),
+                                 "box_xyxy": [round(v, 1) for v in i.box], "area_px": int(i.mask.sum()), "mask": f"masks/{k:03d}_{i.name}.png"})
+                    t.add_row(f.name, i.name, f"{i.score:.2f}", ", ".join(f"{v:.0f}" for v in i.box), str(int(i.mask.sum())), f"{dt:.2f}")
+                if not inst:
+                    t.add_row(f.name, "(none found)", "", "", "", f"{dt:.2f}")
+                write_json(d / "instances.json", {"image": str(f), "weights": str(weights), "crf": seg.crf.to_dict() if seg.crf else None,
+                                                  "time_s": round(dt, 3), "instances": rows})
+                write_image(d / "overlay.png", draw_instances(image, inst))
+            prog.advance(task)
+    out_console.print(t)
+    out_console.print(f"wrote {out}/<image>/instances.json, masks/ and overlay.png")
+
+
+def _open_seg_dataset(dataset: Path, split: Optional[str], seg):
+    from finepose.cnn.datasets import BopSegDataset, open_dataset
+    from finepose.cnn.evaluate import check_classes
+
+    ds = open_dataset(dataset, split, obj_ids=seg.spec.obj_ids)
+    if isinstance(ds, BopSegDataset) and seg.spec.obj_ids is None:
+        raise FineposeError(f"{seg.weights}: weights for classes {seg.class_names[:5]}..., not for a BOP dataset's objects")
+    if isinstance(ds, BopSegDataset):
+        annotated = {g.obj_id for im in ds.images for g in im.gt}
+        if not annotated & set(seg.spec.obj_ids):
+            raise FineposeError(f"{seg.weights}: weights for objects {seg.spec.obj_ids}, none annotated in {dataset}")
+    check_classes(ds, seg, str(dataset))
+    return ds
+
+
+def _subset(n: int, max_images: Optional[int], seed: int = 0) -> list[int]:
+    import numpy as np
+
+    if max_images is None or max_images >= n:
+        return list(range(n))
+    return sorted(np.random.default_rng(seed).choice(n, size=max_images, replace=False).tolist())
+
+
+@app.command("eval-seg")
+def eval_seg_cmd(
+    dataset: Path = typer.Argument(..., help="BOP folder (masks optional: without them only box AP) or VOC / SBD folder."),
+    weights: list[Path] = typer.Option(..., "--weights", help="Checkpoint(s) to compare (repeat the option)."),
+    out: Path = typer.Option(..., "--out", help="Summary JSON to write (a table PNG-free Markdown beside it)."),
+    split: Optional[str] = typer.Option(None, "--split", help="Split folder or image list (default: test for BOP, val for VOC)."),
+    crf: bool = typer.Option(False, "--crf", help="Also score with the dense CRF."),
+    crf_params: Optional[Path] = typer.Option(None, "--crf-params", help="CRF settings from finepose crf-tune (implies --crf)."),
+    max_images: Optional[int] = typer.Option(None, "--max-images", help="Score a seeded random subset of this many images."),
+    score_threshold: float = typer.Option(0.05, "--score-threshold", help="Detections kept for AP (low: AP ranks by score)."),
+    mask_threshold_score: float = typer.Option(0.5, "--iou-score-threshold", help="Detections painted into the class map for mean IoU."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+) -> None:
+    """Mean IoU per class (VOC confusion matrix), mask AP and box AP (COCO) of each network,
+    with and without the dense CRF: a Table 4.1-style comparison."""
+    _need_torch()
+    from finepose.cnn.evaluate import evaluate_outputs, network_outputs
+    from finepose.cnn.infer import Segmenter
+    from finepose.data.io import atomic_path, write_json
+
+    params = _crf_option(crf, crf_params)
+    split = split or ("val" if (dataset / "JPEGImages").is_dir() or (dataset / "inst").is_dir() else None)
+    rows, table = [], Table(title=f"finepose eval-seg: {dataset}")
+    for col in ("network", "CRF", "mean IoU", "mask AP50", "mask AP", "box AP50", "box AP", "net s/img", "CRF s/img"):
+        table.add_column(col)
+    for w in weights:
+        seg = Segmenter(w, device=device, score_threshold=score_threshold)
+        ds = _open_seg_dataset(dataset, split, seg)
+        idx = _subset(len(ds), max_images)
+        with _progress() as prog:
+            task = prog.add_task(f"{w.name}: network", total=len(idx))
+            outputs = network_outputs(ds, seg, idx, on_image=lambda: prog.advance(task))
+            for setting, p in [("none", None)] + ([("crf", params)] if params is not None else []):
+                t2 = prog.add_task(f"{w.name}: score ({setting})", total=len(idx))
+                # AP ranks every detection; mean IoU paints the confident ones only.
+                sc = evaluate_outputs(ds, seg, outputs, p, setting, on_image=lambda: prog.advance(t2))
+                seg.score_threshold = mask_threshold_score
+                miou = evaluate_outputs(ds, seg, outputs, p, setting).mean_iou if ds.has_masks else None
+                seg.score_threshold = score_threshold
+                sc.mean_iou = miou
+                rec = {"weights": str(w), "variant": seg.spec.variant, "backbone": seg.spec.backbone,
+                       "crf": p.to_dict() if p else None, **sc.to_dict()}
+                rows.append(rec)
+                fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+                table.add_row(f"{seg.spec.variant}/{seg.spec.backbone}", setting, fmt(sc.mean_iou),
+                              fmt(sc.mask_ap["AP50"] if sc.mask_ap else None), fmt(sc.mask_ap["AP"] if sc.mask_ap else None),
+                              fmt(sc.box_ap["AP50"]), fmt(sc.box_ap["AP"]), f"{sc.net_s_per_image:.2f}", f"{sc.crf_s_per_image:.2f}")
+    write_json(out, {"dataset": str(dataset), "split": split, "images": len(idx), "results": rows})
+    with atomic_path(out.with_suffix(".md")) as tmp:
+        lines = ["| network | CRF | mean IoU | mask AP50 | mask AP | box AP50 | box AP | net s/img | CRF s/img |", "|" + "---|" * 9]
+        for r in rows:
+            m = r["mask_ap"] or {}
+            lines.append(f"| {r['variant']}/{r['backbone']} | {'yes' if r['crf'] else 'no'} | {r['mean_iou'] if r['mean_iou'] is not None else '-'} | "
+                         f"{m.get('AP50', '-')} | {m.get('AP', '-')} | {r['box_ap']['AP50']} | {r['box_ap']['AP']} | "
+                         f"{r['net_s_per_image']} | {r['crf_s_per_image']} |")
+        tmp.write_text("\n".join(lines) + "\n")
+    out_console.print(table)
+    out_console.print(f"wrote {out} and {out.with_suffix('.md')}")
+
+
+@app.command("crf-tune")
+def crf_tune_cmd(
+    dataset: Path = typer.Argument(..., help="Validation data with masks (BOP or VOC / SBD)."),
+    weights: Path = typer.Option(..., "--weights", help="Checkpoint from finepose train-seg."),
+    out: Path = typer.Option(..., "--out", help="CRF settings JSON to write (use with --crf-params)."),
+    split: Optional[str] = typer.Option(None, "--split", help="Validation split (default: test for BOP, val for VOC)."),
+    max_images: Optional[int] = typer.Option(30, "--max-images", help="Validation images used (seeded subset)."),
+    score_threshold: float = typer.Option(0.5, "--score-threshold", help="Detections painted into the class maps."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+) -> None:
+    """Pick the dense CRF's appearance weight and widths by mean IoU on a validation split."""
+    _need_torch()
+    from finepose.cnn.crf import crf_grid
+    from finepose.cnn.evaluate import crf_tune, evaluate_outputs, network_outputs
+    from finepose.cnn.infer import Segmenter
+    from finepose.data.io import write_json
+
+    seg = Segmenter(weights, device=device, score_threshold=score_threshold)
+    split = split or ("val" if (dataset / "JPEGImages").is_dir() or (dataset / "inst").is_dir() else None)
+    ds = _open_seg_dataset(dataset, split, seg)
+    if not ds.has_masks:
+        raise FineposeError(f"{dataset}: no instance masks; crf-tune needs them")
+    idx = _subset(len(ds), max_images)
+    grid = crf_grid()
+    with _progress() as prog:
+        task = prog.add_task("network", total=len(idx))
+        outputs = network_outputs(ds, seg, idx, on_image=lambda: prog.advance(task))
+        t2 = prog.add_task("CRF settings", total=len(grid))
+        best, scored = crf_tune(ds, seg, outputs, grid, on_setting=lambda: prog.advance(t2))
+    none = evaluate_outputs(ds, seg, outputs, None, "none").mean_iou
+    top = sorted(scored, key=lambda x: -x[1])
+    write_json(out, {"crf": best.to_dict(), "weights": str(weights), "dataset": str(dataset), "images": len(idx),
+                     "mean_iou_without_crf": none, "grid": [{**p.to_dict(), "mean_iou": v} for p, v in top]})
+    t = Table(title=f"crf-tune: {len(idx)} validation images, mean IoU without CRF {none:.4f}")
+    for col in ("appearance weight", "sxy px", "srgb", "mean IoU"):
+        t.add_column(col)
+    for p, v in top[:8]:
+        t.add_row(f"{p.appearance_weight:g}", f"{p.appearance_sxy:g}", f"{p.appearance_srgb:g}", f"{v:.4f}")
+    out_console.print(t)
+    out_console.print(f"wrote {out}")
 
 
 def main() -> None:

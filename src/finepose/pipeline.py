@@ -250,8 +250,10 @@ def estimate_images(
     out: Path,
     options: PipelineOptions | None = None,
     on_image: Callable[[ImageResult], None] | None = None,
+    proposer: Callable[[np.ndarray], Sequence[Proposal]] | None = None,
 ) -> list[ImageResult]:
-    """:func:`find_objects` on every image file; per image ``OUT/<stem>/poses.json`` and
+    """:func:`find_objects` on every image file (with ``proposer(image)``'s region proposals
+    instead of the classical ones when given, e.g. :meth:`finepose.cnn.Segmenter.proposals`); per image ``OUT/<stem>/poses.json`` and
     ``overlay.png``, and ``OUT/results.csv`` (BOP format, ``scene_id`` 0, ``im_id`` the image's
     index) for all. Every file is written atomically; an unreadable image or one of the wrong size
     stops the run before any work on it, with the file named."""
@@ -270,7 +272,8 @@ def estimate_images(
     for k, path in enumerate(images):
         image = read_image(path, camera)
         t0 = time.perf_counter()
-        ests = find_objects(image, camera, library, models, options, renderer=renderer)
+        props = proposer(image) if proposer is not None else None
+        ests = find_objects(image, camera, library, models, options, proposals=props, renderer=renderer)
         dt = time.perf_counter() - t0
         stem = path.stem
         stems[stem] = stems.get(stem, 0) + 1

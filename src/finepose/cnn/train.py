@@ -143,6 +143,9 @@ def train_seg(dataset, out: str | Path, config: TrainConfig, init_weights: str |
             order = np.random.default_rng([config.seed, epoch]).permutation(n)
             idx = [order[(pos + k) % n] for k in range(config.batch_size)]
             rng = np.random.default_rng([config.seed, it, 1])
+            # The RoI samplers draw from torch's generator: seeded per step, so a resumed run
+            # continues exactly as an uninterrupted one.
+            torch.manual_seed(int(rng.integers(2**62)))
             batch = [sample_tensors(augment(dataset[int(i)], rng, hflip=config.hflip), device) for i in idx]
             lr = config.lr_at(it)
             for g in opt.param_groups:
