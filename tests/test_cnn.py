@@ -311,3 +311,30 @@ def test_cli_train_segment_eval_and_errors(tiny_bop, tmp_path):
     res = r.invoke(app, ["segment", str(img), "--weights", str(bad), "--out", str(tmp_path / "s2")])
     assert res.exit_code != 0 and "corrupt or truncated" in str(res.exception)
     assert not (tmp_path / "s2").exists()
+
+
+def test_estimate_with_cnn_proposals(tiny_bop, tmp_path, scene, duck_ape_library, lmo_root):
+    """The CLI's full pipeline runs on the CNN's proposals; weights for other objects are refused."""
+    from typer.testing import CliRunner
+
+    from finepose.cli import app
+    from finepose.data.io import write_image, write_json
+
+    ds = BopSegDataset(tiny_bop, "train")
+    w = tmp_path / "w.pt"
+    train_seg(ds, w, TrainConfig(iterations=2, threads=1, **SMALL))
+    image, cam, _, _ = scene
+    write_image(tmp_path / "scene.png", image)
+    write_json(tmp_path / "camera.json", cam.to_dict())
+    lib = tmp_path / "lib.npz"
+    duck_ape_library.save(lib)
+    res = CliRunner().invoke(app, ["estimate", str(tmp_path / "scene.png"), "--library", str(lib), "--camera", str(tmp_path / "camera.json"),
+                                   "--out", str(tmp_path / "out"), "--models", str(lmo_root / "models"), "--proposals", "cnn", "--weights", str(w), "--min-score", "0"])
+    assert res.exit_code == 0, res.output
+    rec = json.loads((tmp_path / "out" / "scene" / "poses.json").read_text())
+    assert {e["obj_id"] for e in rec.get("objects", rec.get("estimates", []))} <= {1, 9}
+    seg = Segmenter(w)
+    with pytest.raises(FineposeError, match="none of the library"):
+        seg.check_objects([12], "the library")
+    for p in seg.proposals(image):
+        assert p.source == "cnn" and p.candidates[0][0] in (1, 5, 9) and p.mask.shape == image.shape[:2]

@@ -107,32 +107,35 @@ class Backbone(nn.Module):
 
 class DeconvMaskHead(nn.Module):
     """Deconvolution network on a 14x14 RoI feature: conv, conv, max-pool (switches kept) to 7x7,
-    a 7x7 convolution to a 1x1 bottleneck, a 7x7 deconvolution, unpooling with the switches back to 14x14,
-    deconvolution, and a stride-2 deconvolution to 28x28."""
+    a 7x7 convolution to a 1x1 bottleneck, a 7x7 deconvolution, unpooling with the switches back
+    to 14x14, deconvolution, and a stride-2 deconvolution to 28x28. Batch normalisation after
+    every (de)convolution, as DeconvNet (Noh et al. 2015)."""
 
     def __init__(self, in_channels: int = NECK_CHANNELS, width: int = 128):
         super().__init__()
-        self.conv1 = nn.Conv2d(in_channels, width, 3, padding=1)
-        self.conv2 = nn.Conv2d(width, width, 3, padding=1)
+
+        def block(conv: nn.Module, ch: int) -> nn.Sequential:
+            return nn.Sequential(conv, nn.BatchNorm2d(ch), nn.ReLU(inplace=True))
+
+        self.conv1 = block(nn.Conv2d(in_channels, width, 3, padding=1), width)
+        self.conv2 = block(nn.Conv2d(width, width, 3, padding=1), width)
         self.pool = nn.MaxPool2d(2, 2, return_indices=True)
         # DeconvNet's fully connected bottleneck: a 7x7 convolution to 1x1, a 7x7 deconvolution back.
-        self.fc = nn.Conv2d(width, 2 * width, 7)
-        self.deconv_fc = nn.ConvTranspose2d(2 * width, width, 7)
+        self.fc = block(nn.Conv2d(width, 2 * width, 7), 2 * width)
+        self.deconv_fc = block(nn.ConvTranspose2d(2 * width, width, 7), width)
         self.unpool = nn.MaxUnpool2d(2, 2)
-        self.deconv2 = nn.ConvTranspose2d(width, width, 3, padding=1)
-        self.deconv1 = nn.ConvTranspose2d(width, width, 2, stride=2)
+        self.deconv2 = block(nn.ConvTranspose2d(width, width, 3, padding=1), width)
+        self.deconv1 = block(nn.ConvTranspose2d(width, width, 2, stride=2), width)
         self.out_channels = width
+        relu_init(self)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.relu(self.conv1(x))
-        x = F.relu(self.conv2(x))
+        x = self.conv2(self.conv1(x))
         size = x.shape[-2:]
         x, switches = self.pool(x)
-        x = F.relu(self.fc(x))
-        x = F.relu(self.deconv_fc(x))
+        x = self.deconv_fc(self.fc(x))
         x = self.unpool(x, switches, output_size=size)
-        x = F.relu(self.deconv2(x))
-        return F.relu(self.deconv1(x))
+        return self.deconv1(self.deconv2(x))
 
 
 class PixelSoftmaxPredictor(nn.Module):
@@ -161,6 +164,7 @@ class VknBlock(nn.Module):
                           nn.Conv2d(width, num_classes, 1))
             for k, d in kernels
         )
+        relu_init(self)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.stack([b(x) for b in self.branches]).sum(0)
@@ -213,6 +217,7 @@ class SegNet(nn.Module):
         self.num_classes = num_classes
         self.backbone = Backbone(backbone)
         self.neck = nn.Sequential(nn.Conv2d(self.backbone.stage_channels[-1], NECK_CHANNELS, 1), nn.ReLU(inplace=True))
+        relu_init(self.neck)
         self.transform = GeneralizedRCNNTransform(min_side_px, max_side_px, IMAGENET_MEAN, IMAGENET_STD)
         anchors = AnchorGenerator(sizes=((24, 48, 96, 192, 384),), aspect_ratios=((0.5, 1.0, 2.0),))
         self.rpn = RegionProposalNetwork(
@@ -301,6 +306,17 @@ def box_masks(probs: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor) ->
         xb, yb = min(int(x1 + 0.999), w), min(int(y1 + 0.999), h)
         out[k, ya:yb, xa:xb] = probs[int(labels[k]), ya:yb, xa:xb]
     return out
+
+
+def relu_init(module: nn.Module) -> None:
+    """He initialisation of every (de)convolution in ``module``: PyTorch's default shrinks the
+    signal through a deep ReLU stack trained from random weights, and the mask head then barely
+    learns (its loss stayed at ln 2 for 150 iterations)."""
+    for m in module.modules():
+        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
 
 
 def count_parameters(model: nn.Module) -> int:

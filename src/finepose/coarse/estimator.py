@@ -2,7 +2,8 @@
 Seeing 3D Chairs does) and ``pipeline`` (coarse hypotheses refined by fine alignment, the best
 kept). In the ``full`` tier both run :func:`finepose.pipeline.find_objects` on the image alone
 (``pipeline`` refines, ``nearest-exemplar`` does not); its settings are options
-(``--option per_object=3`` etc., see :class:`finepose.pipeline.PipelineOptions`)."""
+(``--option per_object=3`` etc., see :class:`finepose.pipeline.PipelineOptions`); ``--option
+proposals=cnn [weights=W.pt] [crf=true]`` takes the CNN's region proposals instead of the classical ones."""
 
 from __future__ import annotations
 
@@ -35,7 +36,8 @@ class NearestExemplarEstimator(Estimator):
     has_coarse = True
     refines = False
 
-    def __init__(self, models, library: str | None = None, views: str = "thesis", silhouette_weight: float = 0.0, **kw):
+    def __init__(self, models, library: str | None = None, views: str = "thesis", silhouette_weight: float = 0.0,
+                 proposals: str = "classical", weights: str | None = None, crf: bool = False, **kw):
         from dataclasses import fields
 
         from finepose.pipeline import PipelineOptions
@@ -53,11 +55,29 @@ class NearestExemplarEstimator(Estimator):
         # Evaluation keeps every estimate (recall and AR count them all; precision is reported).
         pipe.setdefault("min_score", 0.0)
         self.pipeline_options = PipelineOptions(**pipe)
+        if proposals not in ("classical", "cnn"):
+            raise FineposeError(f"option proposals must be classical or cnn, got {proposals!r}")
+        self.proposals = proposals
+        self.weights = weights
+        self.segmenter = None
+        if proposals == "cnn":
+            from finepose.cnn import CrfParams, Segmenter, shipped_weights
+
+            # One torch thread per process: evaluation runs one worker per core.
+            self.segmenter = Segmenter(weights or shipped_weights(), crf=CrfParams() if str(crf).lower() in ("1", "true", "yes") else None,
+                                       threads=1)
+            self.segmenter.check_objects(list(self.library.object_ids), "the library")
+        elif weights is not None or crf:
+            raise FineposeError("options weights and crf are for proposals=cnn")
+
+    def _proposals(self, image):
+        """The CNN's proposals, or None for the classical ones."""
+        return None if self.segmenter is None else self.segmenter.proposals(image, list(self.library.object_ids))
 
     def estimate_image(self, image, camera) -> list[Estimate]:
         from finepose.pipeline import find_objects
 
-        return find_objects(image, camera, self.library, self.models, self.pipeline_options)
+        return find_objects(image, camera, self.library, self.models, self.pipeline_options, proposals=self._proposals(image))
 
     def estimate_target(self, image, camera, target: TargetInput) -> Estimate:
         from finepose.coarse.identify import coarse_hypotheses, segment_in_box
