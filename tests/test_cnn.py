@@ -226,8 +226,8 @@ def test_training_fits_one_image(tiny_bop, tmp_path):
     """A few dozen steps on a single image drive the loss down and find its objects' pixels."""
     ds = BopSegDataset(tiny_bop, "train", scene_ids=[1])
     ds.images = ds.images[:1]
-    ck = train_seg(ds, tmp_path / "fit.pt", TrainConfig(variant="vkn-hole", backbone="resnet18", iterations=60, lr=0.01,
-                                                         warmup=10, threads=2, checkpoint_every=100, **SMALL))
+    ck = train_seg(ds, tmp_path / "fit.pt", TrainConfig(variant="vkn-hole", backbone="resnet18", iterations=40, lr=0.01,
+                                                         warmup=10, threads=1, checkpoint_every=100, **SMALL))
     first = np.mean([r["loss_semantic"] for r in ck.losses[:5]])
     last = np.mean([r["loss_semantic"] for r in ck.losses[-5:]])
     assert last < 0.5 * first

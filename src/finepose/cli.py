@@ -179,6 +179,7 @@ def demo_cmd(
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic scene (and of the refine tier's starting poses)."),
     tier: str = typer.Option("full", "--tier", help="full: find the objects from the images alone; refine: fine alignment from perturbed true poses."),
     features: str = typer.Option("ensemble", "--features", help="Refine tier: bhog, shape-context, chamfer, ensemble or none."),
+    proposals: str = typer.Option("classical", "--proposals", help="Full tier: region proposals from classical (colour superpixels + GrabCut) or cnn (the shipped network)."),
 ) -> None:
     """Find the 8 LM-O objects in a real LM-O image and a synthetic scene shipped with the package."""
     from finepose.demo import run_demo
@@ -199,7 +200,7 @@ def demo_cmd(
             else:
                 prog.advance(state["scene"])
 
-        report = run_demo(out, seed=seed, on_library=lambda _: prog.advance(task), on_scene=scene)
+        report = run_demo(out, seed=seed, on_library=lambda _: prog.advance(task), on_scene=scene, proposals=proposals)
     out_console.print(f"library: {'loaded from the cache' if report.library_cached else 'built and cached'} in {report.library_s:.1f} s")
     for sc in report.scenes:
         t = Table(title=f"{sc.scene} image: {sum(r.found for r in sc.rows)} of {len(sc.rows)} objects found in {sc.time_s:.1f} s")
@@ -595,11 +596,11 @@ def library_build_cmd(
 
 # ---------------------------------------------------------------- CNN proposals
 def _need_torch() -> None:
-    try:
-        import torch  # noqa: F401
-        import torchvision  # noqa: F401
-    except ImportError:
-        raise FineposeError("the CNN commands need torch and torchvision: pip install 'finepose[cnn]'") from None
+    from importlib.util import find_spec
+
+    missing = [m for m in ("torch", "torchvision", "pydensecrf") if find_spec(m) is None]
+    if missing:
+        raise FineposeError(f"the CNN commands need {', '.join(missing)}: pip install 'finepose[cnn]'")
 
 
 @app.command("train-seg")

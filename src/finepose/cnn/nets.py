@@ -165,6 +165,8 @@ class VknBlock(nn.Module):
             for k, d in kernels
         )
         relu_init(self)
+        for b in self.branches:  # classifiers start small: four summed branches of large scores diverge
+            nn.init.normal_(b[-1].weight, std=0.01)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.stack([b(x) for b in self.branches]).sum(0)
