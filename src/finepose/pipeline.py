@@ -44,6 +44,9 @@ class PipelineOptions:
         nms_iou: an estimate whose rendered silhouette overlaps a better one's by this IoU or more
             is dropped: two objects do not fill the same pixels.
         depth_range_mm: depths the objects may be at (sets the proposal window sizes).
+        proposal_masks: proposals of these sources (``cnn``, ``classical``) give the refinement
+            their mask as the object's visible pixels; the others only seed its own segmentation
+            (the classical masks are too rough to hold the fit to).
     """
 
     per_object: int = 3
@@ -57,6 +60,7 @@ class PipelineOptions:
     refine: bool = True
     min_score: float = 0.5
     nms_iou: float = 0.3
+    proposal_masks: tuple[str, ...] = ("cnn",)
     depth_range_mm: tuple[float, float] = (300.0, 2000.0)
 
 
@@ -117,6 +121,7 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
         # refinement (aligned briefly, the best fit finished): measured, 43% of targets within 6 deg
         # against 29% refining the best-screened hypothesis alone.
         est = refine(image, camera, models[o], screened[0].pose, features=opt.features, renderer=renderer,
+                     mask=p.mask if p.source in opt.proposal_masks else None,
                      init_uncertainty=(30.0, 0.3, 0.3), max_iterations=opt.max_iterations,
                      segment_max_side_px=opt.segment_max_side_px, other_starts=[h.pose for h in screened[1:]],
                      screen_iterations=opt.screen_iterations)

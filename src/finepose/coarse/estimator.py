@@ -50,7 +50,11 @@ class NearestExemplarEstimator(Estimator):
         defaults = PipelineOptions()
         for k, v in pipe.items():
             d = getattr(defaults, k)
-            pipe[k] = tuple(float(x) for x in v) if isinstance(d, tuple) else type(d)(v)
+            if isinstance(d, tuple):
+                items = v.split(",") if isinstance(v, str) else v if isinstance(v, (list, tuple)) else [v]
+                pipe[k] = tuple(str(x) if d and isinstance(d[0], str) else float(x) for x in items if x != "")
+            else:
+                pipe[k] = type(d)(v)
         pipe["refine"] = self.refines
         # Evaluation keeps every estimate (recall and AR count them all; precision is reported).
         pipe.setdefault("min_score", 0.0)
