@@ -338,3 +338,14 @@ def test_estimate_with_cnn_proposals(tiny_bop, tmp_path, scene, duck_ape_library
         seg.check_objects([12], "the library")
     for p in seg.proposals(image):
         assert p.source == "cnn" and p.candidates[0][0] in (1, 5, 9) and p.mask.shape == image.shape[:2]
+
+
+def test_shipped_network():
+    """The package ships the LM-O deconv network, small enough (<= 25 MB), loadable as fp32."""
+    from finepose.cnn import shipped_weights
+
+    p = shipped_weights()
+    assert p.stat().st_size <= 25 * 2**20
+    seg = Segmenter(p)
+    assert (seg.spec.variant, seg.spec.backbone) == ("deconv", "resnet18")
+    assert seg.spec.obj_ids == [1, 5, 6, 8, 9, 10, 11, 12]

@@ -101,3 +101,11 @@ def load_state(net, ckpt: Checkpoint, path: str | Path) -> None:
     except RuntimeError as e:
         raise FineposeError(f"{path}: weights do not fit a {ckpt.spec.variant}/{ckpt.spec.backbone} network "
                             f"({str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else e})") from None
+
+
+def export_weights(src: str | Path, dst: str | Path) -> Path:
+    """A deployable copy of a checkpoint: fp16 weights, no optimizer state (about a quarter of
+    the training checkpoint's size); loads like any checkpoint."""
+    ckpt = load_checkpoint(src)
+    save_checkpoint(dst, ckpt, half=True)
+    return Path(dst)

@@ -105,7 +105,7 @@ def evaluate_outputs(dataset, segmenter: Segmenter, outputs: Sequence[tuple[int,
         s = dataset[i]
         h, w = s.image.shape[:2]
         t0 = time.perf_counter()
-        inst: list[Instance] = segmenter.instances(s.image, raw, crf=crf)
+        inst: list[Instance] = segmenter.instances(s.image, raw, crf=crf, keep_empty=True)
         crf_time += time.perf_counter() - t0 if crf is not None else 0.0
         for store in (store_m, store_b):
             store.gt_images.append({"id": k, "width": w, "height": h})

@@ -96,8 +96,11 @@ class Segmenter:
         return RawOutput(out["boxes"].cpu().numpy(), out["labels"].cpu().numpy(), out["scores"].cpu().numpy(),
                          out["masks"][:, 0].cpu().numpy(), None if sem is None else sem.cpu().numpy(), time.perf_counter() - t0)
 
-    def instances(self, image: np.ndarray, raw: RawOutput, crf: CrfParams | None | str = "default") -> list[Instance]:
-        """Instances of a raw output, best first (``crf``: "default" uses the segmenter's setting)."""
+    def instances(self, image: np.ndarray, raw: RawOutput, crf: CrfParams | None | str = "default",
+                  keep_empty: bool = False) -> list[Instance]:
+        """Instances of a raw output, best first (``crf``: "default" uses the segmenter's setting).
+        Detections whose mask comes out empty are dropped unless ``keep_empty`` (box scores count
+        every detection)."""
         crf = self.crf if crf == "default" else crf
         keep = np.flatnonzero(raw.scores >= self.score_threshold)
         keep = keep[np.argsort(-raw.scores[keep], kind="stable")]
@@ -126,7 +129,7 @@ class Segmenter:
                 masks = np.stack([lab == k + 1 for k in range(len(keep))])
         out = []
         for k, i in enumerate(keep):
-            if not masks[k].any():
+            if not keep_empty and not masks[k].any():
                 continue
             lab = int(labels[k])
             obj = self.spec.obj_ids[lab - 1] if self.spec.obj_ids else None
