@@ -126,14 +126,16 @@ def test_estimate_bad_input(tmp_path, scene, duck_ape_library, lmo_root):
 
 
 def test_find_objects_on_given_mask_proposals(scene, duck_ape_library, lmo_models, renderer):
-    """Proposals as the CNN gives them (one object, a visible mask) drive the pipeline; their masks
-    hold the refinement, and the candidate object is the one refined."""
+    """Proposals as the CNN gives them (one object, a visible mask) drive the pipeline, the mask
+    seeding the refinement's segmentation or (``proposal_masks``) holding it."""
+    from finepose.pipeline import PipelineOptions
     from finepose.propose import Proposal
 
     image, cam, truths, masks = scene
     props = [Proposal(masks[o], mask_box(masks[o]), 0.9, [(o, 0.9)], source="cnn") for o in (9, 1)]
-    found = find_objects(image, cam, duck_ape_library, {k: lmo_models[k] for k in (1, 9)}, proposals=props, renderer=renderer)
-    assert sorted(e.obj_id for e in found) == [1, 9]
-    for e in found:
-        sym = lmo_models[e.obj_id].symmetry_transforms()[0]
-        assert M.symmetric_rotation_error_deg(e.pose.R, truths[e.obj_id].R, sym) < 5.0
+    for opts in (PipelineOptions(), PipelineOptions(proposal_masks=("cnn",))):
+        found = find_objects(image, cam, duck_ape_library, {k: lmo_models[k] for k in (1, 9)}, opts, proposals=props, renderer=renderer)
+        assert sorted(e.obj_id for e in found) == [1, 9]
+        for e in found:
+            sym = lmo_models[e.obj_id].symmetry_transforms()[0]
+            assert M.symmetric_rotation_error_deg(e.pose.R, truths[e.obj_id].R, sym) < 5.0

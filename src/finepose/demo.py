@@ -163,6 +163,16 @@ def run_demo(out_dir: str | Path, seed: int = 0, on_library: Callable[[int], Non
     from finepose.render.overlay import draw_overlay
     from finepose.render.renderer import default_renderer
 
+    segmenter = None
+    if proposals == "cnn":
+        from finepose.cnn import Segmenter, shipped_weights
+
+        # Before the first render: torch's triton and Mesa's LLVM crash when Mesa loads first.
+        segmenter = Segmenter(shipped_weights())
+    elif proposals != "classical":
+        from finepose.errors import FineposeError
+
+        raise FineposeError(f"--proposals must be classical or cnn, got {proposals!r}")
     models = demo_models()
     t0 = time.perf_counter()
     library, cached = demo_library(models, on_library)
@@ -177,15 +187,6 @@ def run_demo(out_dir: str | Path, seed: int = 0, on_library: Callable[[int], Non
     renderer = default_renderer()
     reports, images = [], {}
     opts = PipelineOptions()
-    segmenter = None
-    if proposals == "cnn":
-        from finepose.cnn import Segmenter, shipped_weights
-
-        segmenter = Segmenter(shipped_weights())
-    elif proposals != "classical":
-        from finepose.errors import FineposeError
-
-        raise FineposeError(f"--proposals must be classical or cnn, got {proposals!r}")
     for name, image, camera, truths in (("real", real, cam, real_truth), ("synthetic", syn_image, syn_cam, syn_truth)):
         if on_scene is not None:
             on_scene(name)

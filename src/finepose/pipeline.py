@@ -45,8 +45,10 @@ class PipelineOptions:
             is dropped: two objects do not fill the same pixels.
         depth_range_mm: depths the objects may be at (sets the proposal window sizes).
         proposal_masks: proposals of these sources (``cnn``, ``classical``) give the refinement
-            their mask as the object's visible pixels; the others only seed its own segmentation
-            (the classical masks are too rough to hold the fit to).
+            their mask as the object's visible pixels; the others only seed its own segmentation.
+            None by default: neither the classical nor the shipped CNN's masks are good enough to
+            hold the fit to (measured, CNN proposals on real LM-O: AR_MSPD 0.126 letting the
+            refinement segment, 0.087 holding it to the CNN's masks; synthetic 0.067 / 0.039).
     """
 
     per_object: int = 3
@@ -60,7 +62,7 @@ class PipelineOptions:
     refine: bool = True
     min_score: float = 0.5
     nms_iou: float = 0.3
-    proposal_masks: tuple[str, ...] = ("cnn",)
+    proposal_masks: tuple[str, ...] = ()
     depth_range_mm: tuple[float, float] = (300.0, 2000.0)
 
 

@@ -61,6 +61,9 @@ class Segmenter:
         crf: dense-CRF settings, or None for the network's masks as they are.
         variant: when given, the checkpoint must be of this variant.
         threads: CPU threads for torch (None: torch's default).
+
+    Create it before the process's first render: loading torch (its triton library) after Mesa's
+    EGL driver has loaded its LLVM crashes the process.
     """
 
     def __init__(self, weights: str | Path, device: str = "cpu", score_threshold: float = 0.5, crf: CrfParams | None = None,

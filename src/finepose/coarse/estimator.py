@@ -52,7 +52,9 @@ class NearestExemplarEstimator(Estimator):
             d = getattr(defaults, k)
             if isinstance(d, tuple):
                 items = v.split(",") if isinstance(v, str) else v if isinstance(v, (list, tuple)) else [v]
-                pipe[k] = tuple(str(x) if d and isinstance(d[0], str) else float(x) for x in items if x != "")
+                items = [x for x in items if x not in ("", "none")]
+                numeric = all(isinstance(x, (int, float)) or str(x).replace(".", "", 1).lstrip("-").isdigit() for x in items)
+                pipe[k] = tuple(float(x) for x in items) if numeric and items else tuple(str(x) for x in items)
             else:
                 pipe[k] = type(d)(v)
         pipe["refine"] = self.refines
