@@ -750,7 +750,7 @@ def _subset(n: int, max_images: Optional[int], seed: int = 0) -> list[int]:
 def eval_seg_cmd(
     dataset: Path = typer.Argument(..., help="BOP folder (masks optional: without them only box AP) or VOC / SBD folder."),
     weights: list[Path] = typer.Option(..., "--weights", help="Checkpoint(s) to compare (repeat the option)."),
-    out: Path = typer.Option(..., "--out", help="Summary JSON to write (a table PNG-free Markdown beside it)."),
+    out: Path = typer.Option(..., "--out", help="Summary JSON to write (and a Markdown table beside it, .md)."),
     split: Optional[str] = typer.Option(None, "--split", help="Split folder or image list (default: test for BOP, val for VOC)."),
     crf: bool = typer.Option(False, "--crf", help="Also score with the dense CRF."),
     crf_params: Optional[Path] = typer.Option(None, "--crf-params", help="CRF settings from finepose crf-tune (implies --crf)."),
