@@ -13,7 +13,7 @@ COMMON="--lr 0.01 --warmup 200 --lr-step 1600 --min-side-px 384 --max-side-px 51
 [ -d $D/cnn_val ] || $F synth --models $LMO/models --out $D/cnn_val --scenes 6 --images-per-scene 5 --seed 2
 [ -d $D/synth_lmo ] || $F synth --models $LMO/models --out $D/synth_lmo --scenes 20 --images-per-scene 5
 
-mkdir -p $D/cnn_runs
+mkdir -p $D/cnn_runs $D/cnn_eval
 # The shipped network (run in parallel with the two below, one thread each, on 2 cores);
 # its checkpoint at iteration 300 is the table's deconv row (copied when reached).
 $F train-seg $D/cnn_train --out $D/cnn_runs/deconv_resnet18.pt --variant deconv --backbone resnet18 \
@@ -23,3 +23,26 @@ for v in vkn-hole vkn-hole-skip; do
      --time-budget-min 30 $COMMON
 done
 wait
+
+# The table (300 iterations each), CRF settings tuned on the validation split with the deconv row.
+$F crf-tune $D/cnn_val --weights $D/cnn_runs/deconv_resnet18.it00300.pt --out $D/cnn_eval/crf_deconv300.json --max-images 30
+$F eval-seg $D/synth_lmo --weights $D/cnn_runs/deconv_resnet18.it00300.pt --weights $D/cnn_runs/vkn-hole_resnet18.pt \
+   --weights $D/cnn_runs/vkn-hole-skip_resnet18.pt --crf-params $D/cnn_eval/crf_deconv300.json --out $D/cnn_eval/table300.json
+
+# The shipped network: the first run above was stopped at iteration 850 and resumed with a
+# 1100-iteration lr step (see src/finepose/cnn/weights/TRAINING.md); then exported and scored.
+$F train-seg $D/cnn_train --out $D/cnn_runs/deconv_resnet18.pt --variant deconv --backbone resnet18 \
+   --iterations 1400 --keep-every 300 --lr 0.01 --warmup 200 --lr-step 1100 --min-side-px 384 --max-side-px 512 --threads 2
+W=src/finepose/cnn/weights/lmo_deconv_resnet18.pt
+.venv/bin/python -c "from finepose.cnn.checkpoint import export_weights; export_weights('$D/cnn_runs/deconv_resnet18.pt', '$W')"
+mkdir -p $D/cnn_eval
+$F crf-tune $D/cnn_val --weights $W --out $D/cnn_eval/crf_final.json --max-images 30
+$F eval-seg $D/synth_lmo --weights $W --crf-params $D/cnn_eval/crf_final.json --out $D/cnn_eval/final_synth.json
+$F eval-seg $LMO --weights $W --out $D/cnn_eval/final_real.json
+# Full tier with CNN proposals (libraries as in the README's pose tables).
+[ -f $D/lmo.npz ] || $F library build --models $LMO/models --out $D/lmo.npz
+[ -f $D/lmo_full.npz ] || $F library build --models $LMO/models --out $D/lmo_full.npz --views thesis-full
+$F eval $LMO --estimator pipeline --tier full --workers 2 --option library=$D/lmo.npz --option proposals=cnn --out $D/cnn_eval/lmo_full_cnn
+$F eval $LMO --estimator pipeline --tier full --workers 2 --option library=$D/lmo.npz --option proposals=cnn \
+   --option proposal_masks=cnn --out $D/cnn_eval/lmo_full_cnn_mask_held
+$F eval $D/synth_lmo --estimator pipeline --tier full --workers 2 --option library=$D/lmo_full.npz --option proposals=cnn --out $D/cnn_eval/syn_full_cnn
