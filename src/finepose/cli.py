@@ -781,11 +781,8 @@ def eval_seg_cmd(
             for setting, p in [("none", None)] + ([("crf", params)] if params is not None else []):
                 t2 = prog.add_task(f"{w.name}: score ({setting})", total=len(idx))
                 # AP ranks every detection; mean IoU paints the confident ones only.
-                sc = evaluate_outputs(ds, seg, outputs, p, setting, on_image=lambda: prog.advance(t2))
-                seg.score_threshold = mask_threshold_score
-                miou = evaluate_outputs(ds, seg, outputs, p, setting).mean_iou if ds.has_masks else None
-                seg.score_threshold = score_threshold
-                sc.mean_iou = miou
+                sc = evaluate_outputs(ds, seg, outputs, p, setting, on_image=lambda: prog.advance(t2),
+                                      iou_score_threshold=mask_threshold_score)
                 rec = {"weights": str(w), "variant": seg.spec.variant, "backbone": seg.spec.backbone,
                        "crf": p.to_dict() if p else None, **sc.to_dict()}
                 rows.append(rec)
@@ -835,7 +832,7 @@ def crf_tune_cmd(
         outputs = network_outputs(ds, seg, idx, on_image=lambda: prog.advance(task))
         t2 = prog.add_task("CRF settings", total=len(grid))
         best, scored = crf_tune(ds, seg, outputs, grid, on_setting=lambda: prog.advance(t2))
-    none = evaluate_outputs(ds, seg, outputs, None, "none").mean_iou
+    none = evaluate_outputs(ds, seg, outputs, None, "none", ap=False).mean_iou
     top = sorted(scored, key=lambda x: -x[1])
     write_json(out, {"crf": best.to_dict(), "weights": str(weights), "dataset": str(dataset), "images": len(idx),
                      "mean_iou_without_crf": none, "grid": [{**p.to_dict(), "mean_iou": v} for p, v in top]})

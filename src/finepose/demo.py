@@ -195,8 +195,9 @@ def run_demo(out_dir: str | Path, seed: int = 0, on_library: Callable[[int], Non
         if segmenter is not None:
             from finepose.cnn import draw_instances
 
-            props = segmenter.proposals(image, list(library.object_ids))
-            images[f"{name}_cnn.png"] = draw_instances(image, segmenter.segment(image))
+            inst = segmenter.segment(image)
+            props = segmenter.proposals(image, list(library.object_ids), instances=inst)
+            images[f"{name}_cnn.png"] = draw_instances(image, inst)
         ests = find_objects(image, camera, library, models, opts, proposals=props, renderer=renderer)
         dt = time.perf_counter() - t1
         reports.append(_report(name, image, camera, truths, ests, models, dt, f"{name}.png"))

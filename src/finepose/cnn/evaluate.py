@@ -92,39 +92,37 @@ class SegScores:
 
 
 def evaluate_outputs(dataset, segmenter: Segmenter, outputs: Sequence[tuple[int, RawOutput]], crf: CrfParams | None,
-                     setting: str, on_image: Callable[[], None] | None = None) -> SegScores:
-    """Scores of the network's cached outputs ``[(dataset index, raw)]`` under one CRF setting."""
+                     setting: str, on_image: Callable[[], None] | None = None, iou_score_threshold: float | None = None,
+                     ap: bool = True) -> SegScores:
+    """Scores of the network's cached outputs ``[(dataset index, raw)]`` under one CRF setting.
+
+    AP ranks every detection above the segmenter's threshold; mean IoU paints the class map with
+    the detections above ``iou_score_threshold`` (default: the same), segmented on their own (with
+    a CRF, one run among the confident ones only). ``ap=False`` skips AP (mean IoU alone)."""
     import time
 
     n = len(dataset.class_names) + 1
     conf = np.zeros((n, n), np.int64)
     store_m, store_b = _Coco(), _Coco()
     has_masks = dataset.has_masks
+    iou_thr = segmenter.score_threshold if iou_score_threshold is None else iou_score_threshold
     crf_time = 0.0
     for k, (i, raw) in enumerate(outputs):
         s = dataset[i]
         h, w = s.image.shape[:2]
         t0 = time.perf_counter()
-        inst: list[Instance] = segmenter.instances(s.image, raw, crf=crf, keep_empty=True)
+        inst: list[Instance] = segmenter.instances(s.image, raw, crf=crf, keep_empty=True) if ap else []
         crf_time += time.perf_counter() - t0 if crf is not None else 0.0
-        for store in (store_m, store_b):
-            store.gt_images.append({"id": k, "width": w, "height": h})
-        for j, lab in enumerate(s.labels):
-            x0, y0, x1, y1 = (float(v) for v in s.boxes[j])
-            box = [x0, y0, x1 - x0, y1 - y0]
-            base = {"id": len(store_b.gt_anns) + 1, "image_id": k, "category_id": int(lab), "bbox": box, "iscrowd": 0}
-            store_b.gt_anns.append({**base, "area": box[2] * box[3]})
-            if has_masks:
-                store_m.gt_anns.append({**base, "area": float(s.masks[j].sum()), "segmentation": _rle(s.masks[j])})
-        for d in inst:
-            x0, y0, x1, y1 = d.box
-            det = {"image_id": k, "category_id": d.label, "score": d.score, "bbox": [x0, y0, x1 - x0, y1 - y0]}
-            store_b.dets.append(det)
-            if has_masks:
-                store_m.dets.append({**det, "segmentation": _rle(d.mask)})
+        if ap:
+            _store_coco(store_m, store_b, k, s, inst, has_masks)
         if has_masks:
+            if ap and (crf is None or iou_thr == segmenter.score_threshold):
+                # Without a CRF each detection's mask is its own: the confident ones' are the same.
+                painted = [d for d in inst if d.score >= iou_thr]
+            else:
+                painted = segmenter.instances(s.image, raw, crf=crf, score_threshold=iou_thr)
             gt_map = class_map((h, w), s.labels, s.masks)
-            pred_map = class_map((h, w), [d.label for d in inst], [d.mask for d in inst], [d.score for d in inst])
+            pred_map = class_map((h, w), [d.label for d in painted], [d.mask for d in painted], [d.score for d in painted])
             conf += confusion(gt_map, pred_map, n)
         if on_image is not None:
             on_image()
@@ -135,12 +133,32 @@ def evaluate_outputs(dataset, segmenter: Segmenter, outputs: Sequence[tuple[int,
         setting=setting,
         mean_iou=round(float(np.nanmean(ious)), 4) if ious is not None else None,
         per_class_iou={nm: (None if np.isnan(v) else round(float(v), 4)) for nm, v in zip(names, ious)} if ious is not None else {},
-        mask_ap=coco_ap(store_m, n - 1, "segm") if has_masks else None,
-        box_ap=coco_ap(store_b, n - 1, "bbox"),
+        mask_ap=coco_ap(store_m, n - 1, "segm") if has_masks and ap else None,
+        box_ap=coco_ap(store_b, n - 1, "bbox") if ap else {},
         images=len(outputs),
         net_s_per_image=round(float(np.mean([r.time_s for _, r in outputs])) if outputs else 0.0, 4),
         crf_s_per_image=round(crf_time / m, 4),
     )
+
+
+def _store_coco(store_m: _Coco, store_b: _Coco, k: int, s, inst: Sequence[Instance], has_masks: bool) -> None:
+    """One image's ground truth and detections in COCO form (boxes always, masks where known)."""
+    h, w = s.image.shape[:2]
+    for store in (store_m, store_b):
+        store.gt_images.append({"id": k, "width": w, "height": h})
+    for j, lab in enumerate(s.labels):
+        x0, y0, x1, y1 = (float(v) for v in s.boxes[j])
+        box = [x0, y0, x1 - x0, y1 - y0]
+        base = {"id": len(store_b.gt_anns) + 1, "image_id": k, "category_id": int(lab), "bbox": box, "iscrowd": 0}
+        store_b.gt_anns.append({**base, "area": box[2] * box[3]})
+        if has_masks:
+            store_m.gt_anns.append({**base, "area": float(s.masks[j].sum()), "segmentation": _rle(s.masks[j])})
+    for d in inst:
+        x0, y0, x1, y1 = d.box
+        det = {"image_id": k, "category_id": d.label, "score": d.score, "bbox": [x0, y0, x1 - x0, y1 - y0]}
+        store_b.dets.append(det)
+        if has_masks:
+            store_m.dets.append({**det, "segmentation": _rle(d.mask)})
 
 
 def network_outputs(dataset, segmenter: Segmenter, indices: Sequence[int], on_image: Callable[[], None] | None = None) -> list[tuple[int, RawOutput]]:
@@ -167,7 +185,7 @@ def crf_tune(dataset, segmenter: Segmenter, outputs: Sequence[tuple[int, RawOutp
     """The grid setting with the best mean IoU on the validation outputs, and every setting's."""
     scored = []
     for p in grid:
-        scored.append((p, evaluate_outputs(dataset, segmenter, outputs, p, "tune").mean_iou or 0.0))
+        scored.append((p, evaluate_outputs(dataset, segmenter, outputs, p, "tune", ap=False).mean_iou or 0.0))
         if on_setting is not None:
             on_setting()
     best = max(scored, key=lambda x: x[1])[0]

@@ -100,12 +100,13 @@ class Segmenter:
                          out["masks"][:, 0].cpu().numpy(), None if sem is None else sem.cpu().numpy(), time.perf_counter() - t0)
 
     def instances(self, image: np.ndarray, raw: RawOutput, crf: CrfParams | None | str = "default",
-                  keep_empty: bool = False) -> list[Instance]:
-        """Instances of a raw output, best first (``crf``: "default" uses the segmenter's setting).
-        Detections whose mask comes out empty are dropped unless ``keep_empty`` (box scores count
-        every detection)."""
+                  keep_empty: bool = False, score_threshold: float | None = None) -> list[Instance]:
+        """Instances of a raw output, best first (``crf``: "default" uses the segmenter's setting;
+        ``score_threshold`` None: the segmenter's). Detections whose mask comes out empty are
+        dropped unless ``keep_empty`` (box scores count every detection)."""
         crf = self.crf if crf == "default" else crf
-        keep = np.flatnonzero(raw.scores >= self.score_threshold)
+        thr = self.score_threshold if score_threshold is None else score_threshold
+        keep = np.flatnonzero(raw.scores >= thr)
         keep = keep[np.argsort(-raw.scores[keep], kind="stable")]
         if len(keep) == 0:
             return []
@@ -143,16 +144,18 @@ class Segmenter:
         """Instances in (H, W, 3) uint8 RGB, best first."""
         return self.instances(image, self.raw(image))
 
-    def proposals(self, image: np.ndarray, obj_ids: Sequence[int] | None = None) -> list[Proposal]:
-        """Instances as region proposals of the pose pipeline (one candidate object each), for the
-        objects ``obj_ids`` (default: all the network knows)."""
+    def proposals(self, image: np.ndarray, obj_ids: Sequence[int] | None = None,
+                  instances: Sequence[Instance] | None = None) -> list[Proposal]:
+        """Instances (``instances``, default: :meth:`segment`'s) as region proposals of the pose
+        pipeline (one candidate object each), for the objects ``obj_ids`` (default: all the
+        network knows)."""
         if not self.spec.obj_ids:
             raise FineposeError(f"{self.weights}: a network of classes {self.spec.class_names[:3]}..., not of object ids; "
                                 "it cannot propose objects for pose estimation")
         from finepose.propose.proposal import mask_box
 
         out = []
-        for inst in self.segment(image):
+        for inst in self.segment(image) if instances is None else instances:
             if obj_ids is not None and inst.obj_id not in obj_ids:
                 continue
             box = mask_box(inst.mask)
