@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+import torch  # noqa: E402  (the cnn extra is part of the test setup: a missing torch fails, never skips)
 
 from finepose import FineposeError  # noqa: E402
 from finepose.cnn.checkpoint import Checkpoint, NetSpec, load_checkpoint, load_net, save_checkpoint  # noqa: E402
