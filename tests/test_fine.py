@@ -192,6 +192,15 @@ def test_fine_estimator_options(lmo_models):
         FineEstimator(lmo_models, feature="chamfer")
     with pytest.raises(FineposeError, match="features"):
         FineEstimator(lmo_models, features="sift")
+    # Options as the command line gives them (strings, JSON values) take the keyword's type.
+    est = FineEstimator(lmo_models, init_uncertainty="none", hypotheses="false", spread_deg="5", features="none")
+    assert est.options == {"init_uncertainty": None, "hypotheses": False, "spread_deg": 5.0, "features": "none"}
+    assert FineEstimator(lmo_models, init_uncertainty="30,0.2,0.1").options["init_uncertainty"] == (30.0, 0.2, 0.1)
+    assert FineEstimator(lmo_models, init_uncertainty=[30, 0.2, 0.1]).options["init_uncertainty"] == (30.0, 0.2, 0.1)
+    with pytest.raises(FineposeError, match="option hypotheses"):
+        FineEstimator(lmo_models, hypotheses="maybe")
+    with pytest.raises(FineposeError, match="option max_iterations"):
+        FineEstimator(lmo_models, max_iterations="many")
 
 
 def test_proxy_mesh_keeps_the_outline(renderer, camera, lmo_models):
@@ -230,3 +239,42 @@ def test_box_term_pulls_the_silhouette_to_the_visible_box(renderer, camera, lmo_
     dz_with = abs(with_box.pose.t[2] - truth.t[2])
     assert dz_without > 10.0  # the tight mask alone puts the model too far
     assert dz_with < 0.5 * dz_without
+
+
+@pytest.mark.parametrize("obj_id", [6, 9])
+def test_lm_icp_leaves_the_occluded_part_of_the_outline_free(renderer, camera, lmo_models, obj_id):
+    """An occluder hides the left third of the object, and nothing says so: the straight cut in
+    the mask is taken for outline. Residuals that put the model outside the observed outline fade
+    (an occluder explains them), so the model keeps its size and place instead of sliding into the
+    visible part."""
+    model = lmo_models[obj_id]
+    truth = _truth(camera)
+    mask = _mask(renderer, camera, model, truth)
+    xs = np.nonzero(mask)[1]
+    visible = mask.copy()
+    visible[:, : int(xs.min() + 0.35 * np.ptp(xs))] = False
+    ev = ImageEvidence.from_contour(gather_evidence(visible, None, 120).dense)
+    start = _turned(truth, 8.0)
+    prior = (np.radians(20.0), 0.15 * model.diameter_mm, 0.1 * start.t[2])
+    pts = model.eval_points()
+    free = lm_icp(renderer, camera, model, start, ev, prior_sigma=prior)
+    symmetric = lm_icp(renderer, camera, model, start, ev, prior_sigma=prior, outside_falloff=0.0)
+    assert M.mspd(free.pose, truth, pts, camera.K) < 2.0
+    assert M.mspd(symmetric.pose, truth, pts, camera.K) > 5.0
+
+
+def test_box_aligned_pose_moves_the_projection_onto_the_box(camera, lmo_models):
+    from finepose.fine.evidence import box_aligned_pose
+    from finepose.geometry.projection import projected_box
+
+    model = lmo_models[5]
+    truth = _truth(camera)
+    box = projected_box(truth, camera.K, model.vertices)
+    start = Pose(truth.R, truth.t + np.array([30.0, -20.0, 0.0]))
+    moved = projected_box(box_aligned_pose(camera, model, start, box), camera.K, model.vertices)
+    np.testing.assert_allclose(moved, box, atol=1.5)  # perspective: a sideways move changes the outline a little
+    # Occluded: only the right half is visible; the projection is moved just enough to hold it.
+    half = [box[0] + 0.5 * box[2], box[1], 0.5 * box[2], box[3]]
+    held = projected_box(box_aligned_pose(camera, model, start, half), camera.K, model.vertices)
+    assert held[0] <= half[0] + 1.5 and held[0] + held[2] >= half[0] + half[2] - 1.5
+    assert abs(held[1] - box[1]) < 1.5  # the full height is visible: centred vertically

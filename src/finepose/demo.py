@@ -128,7 +128,8 @@ def _synthetic_scene(models: dict[int, ObjectModel], seed: int):
 
 def _report(scene: str, image: np.ndarray, camera: Camera, truths: list[tuple[int, Pose, float]], ests: list[Estimate],
             models: dict[int, ObjectModel], time_s: float, overlay: str) -> SceneReport:
-    from finepose.evaluate.bench import match_estimates, projected_box
+    from finepose.evaluate.bench import match_estimates
+    from finepose.geometry.projection import projected_box
 
     def box(m: ObjectModel, p: Pose):
         return projected_box(p, camera.K, m.eval_points(2000))

@@ -11,7 +11,7 @@ import time
 
 from finepose.errors import FineposeError
 from finepose.estimate import Estimate
-from finepose.evaluate.estimators import Estimator, TargetInput, register_estimator
+from finepose.evaluate.estimators import Estimator, TargetInput, coerce_option, register_estimator
 
 
 def _library(models, library: str | None, views: str):
@@ -49,14 +49,7 @@ class NearestExemplarEstimator(Estimator):
         self.silhouette_weight = float(silhouette_weight)
         defaults = PipelineOptions()
         for k, v in pipe.items():
-            d = getattr(defaults, k)
-            if isinstance(d, tuple):
-                items = v.split(",") if isinstance(v, str) else v if isinstance(v, (list, tuple)) else [v]
-                items = [x for x in items if x not in ("", "none")]
-                numeric = all(isinstance(x, (int, float)) or str(x).replace(".", "", 1).lstrip("-").isdigit() for x in items)
-                pipe[k] = tuple(float(x) for x in items) if numeric and items else tuple(str(x) for x in items)
-            else:
-                pipe[k] = type(d)(v)
+            pipe[k] = coerce_option(k, v, getattr(defaults, k), names[k].type)
         pipe["refine"] = self.refines
         # Evaluation keeps every estimate (recall and AR count them all; precision is reported).
         pipe.setdefault("min_score", 0.0)

@@ -22,6 +22,7 @@ from finepose.estimate import Estimate
 from finepose.evaluate import metrics as M
 from finepose.evaluate.estimators import TIERS, TargetInput, get_estimator_class
 from finepose.geometry.pose import Pose
+from finepose.geometry.projection import projected_box
 
 
 @dataclass
@@ -144,17 +145,6 @@ def _state(cfg: EvalConfig) -> _WorkerState:
         _STATE.clear()
         _STATE[k] = _WorkerState(cfg)
     return _STATE[k]
-
-
-def projected_box(pose: Pose, K: np.ndarray, points: np.ndarray) -> list[float] | None:
-    """BOP box ``[x, y, w, h]`` of model ``points`` (N, 3) projected at ``pose``; None when any lies
-    behind the camera."""
-    p = pose.apply(points)
-    if (p[:, 2] <= 1.0).any():
-        return None
-    uv = M.project_points(p, K)
-    lo, hi = uv.min(axis=0), uv.max(axis=0)
-    return [float(lo[0]), float(lo[1]), float(hi[0] - lo[0]), float(hi[1] - lo[1])]
 
 
 def _articulated_metrics(model, im: BopImage, gt, est: Estimate) -> dict[str, Any]:

@@ -24,6 +24,42 @@ from finepose.models.object_model import ObjectModel
 TIERS = ("refine", "box", "full")
 
 
+def coerce_option(name: str, value: Any, default: Any, annotation: Any = "") -> Any:
+    """``value`` of option ``name`` (as given on the command line: a string, or what JSON made of it)
+    in the type of its ``default``: ``"a,b"`` or a list for tuples, ``none`` for None where the
+    ``annotation`` allows it (else an empty tuple), ``true``/``false`` for booleans. String options
+    keep their text."""
+    text = value.strip().lower() if isinstance(value, str) else None
+    if isinstance(default, str) and isinstance(value, str):
+        return value  # "none" is a value of its own for some (features=none)
+    if value is None or text == "none":
+        if "None" in str(annotation) or default is None:
+            return None
+        if isinstance(default, tuple):
+            return ()
+        raise FineposeError(f"option {name} cannot be none")
+    try:
+        if isinstance(default, bool):
+            if isinstance(value, bool):
+                return value
+            if text in ("1", "true", "yes"):
+                return True
+            if text in ("0", "false", "no"):
+                return False
+            raise ValueError
+        if isinstance(default, tuple):
+            items = value.split(",") if isinstance(value, str) else list(value) if isinstance(value, (list, tuple)) else [value]
+            items = [x.strip() if isinstance(x, str) else x for x in items]
+            items = [x for x in items if x not in ("", "none")]
+            numeric = all(isinstance(x, (int, float)) or str(x).replace(".", "", 1).lstrip("-").isdigit() for x in items)
+            return tuple(float(x) for x in items) if numeric and items else tuple(str(x) for x in items)
+        if default is None:
+            return value
+        return type(default)(value)
+    except (TypeError, ValueError):
+        raise FineposeError(f"option {name}: cannot read {value!r} as {type(default).__name__}") from None
+
+
 @dataclass
 class TargetInput:
     """What an estimator gets for one target of the ``refine`` and ``box`` tiers."""

@@ -6,7 +6,7 @@ import inspect
 
 from finepose.errors import FineposeError
 from finepose.estimate import Estimate
-from finepose.evaluate.estimators import Estimator, TargetInput, register_estimator
+from finepose.evaluate.estimators import Estimator, TargetInput, coerce_option, register_estimator
 
 
 def _refine_options() -> dict[str, inspect.Parameter]:
@@ -33,7 +33,7 @@ class FineEstimator(Estimator):
 
         if options.get("features", "ensemble") not in FEATURES + ("none",):
             raise FineposeError(f"--option features must be one of {', '.join(FEATURES + ('none',))}, got {options['features']!r}")
-        self.options = options
+        self.options = {k: coerce_option(k, v, allowed[k].default, allowed[k].annotation) for k, v in options.items()}
         super().__init__(models)
 
     def estimate_target(self, image, camera, target: TargetInput) -> Estimate:

@@ -46,6 +46,32 @@ def _largest_component(mask: np.ndarray, prefer: np.ndarray | None = None) -> np
     return np.isin(lab, big)
 
 
+def box_aligned_pose(camera: Camera, model: ObjectModel, pose: Pose, box: tuple[float, float, float, float]) -> Pose:
+    """``pose`` shifted sideways so that the model's projected box fits the object's visible ``box``
+    (x, y, w, h px): centred on it along an axis where the two are about as wide, else moved just
+    enough to hold it (the visible part of an occluded object lies inside its projection).
+
+    The refine tier's initial pose may be off sideways by a tenth of the object's size; seeding the
+    segmentation with the silhouette where the box says the object is gives GrabCut better seeds
+    (measured on LM-O: mean IoU with the visible masks 0.595 -> 0.630)."""
+    from finepose.geometry.projection import projected_box
+
+    pb = projected_box(pose, camera.K, model.vertices)
+    if pb is None:
+        return pose
+
+    def shift(a: float, b: float, c: float, d: float) -> float:
+        if b - a >= 0.85 * (d - c):
+            return 0.5 * (a + b) - 0.5 * (c + d)
+        return a - c if a < c else b - d if b > d else 0.0
+
+    bx, by, bw, bh = box
+    dx = shift(bx, bx + bw, pb[0], pb[0] + pb[2])
+    dy = shift(by, by + bh, pb[1], pb[1] + pb[3])
+    z = float(pose.t[2])
+    return Pose(pose.R, pose.t + np.array([dx * z / camera.fx, dy * z / camera.fy, 0.0]))
+
+
 def segment_object(
     image: np.ndarray, camera: Camera, model: ObjectModel, pose: Pose, renderer: Renderer,
     box: tuple[float, float, float, float] | None = None, iterations: int = 4, max_side_px: int = 220,

@@ -12,7 +12,7 @@ from finepose.errors import FineposeError
 from finepose.estimate import Estimate
 from finepose.evaluate.metrics import contour_re_rmse
 from finepose.fine.ensemble import FEATURES, ensemble_matches, prosac_inliers, source_matches
-from finepose.fine.evidence import EdgeMap, Evidence, PhotoImage, gather_evidence, segment_object
+from finepose.fine.evidence import EdgeMap, Evidence, PhotoImage, box_aligned_pose, gather_evidence, segment_object
 from finepose.fine.features import Matches
 from finepose.fine.lm_icp import ImageEvidence, IcpResult, lm_icp
 from finepose.geometry.camera import Camera
@@ -207,7 +207,8 @@ def refine(
             camera.check_image(mask, "mask")
             obs = np.asarray(mask, bool)
         else:
-            obs = segment_object(image, camera, model, init_pose, renderer, box, max_side_px=segment_max_side_px)
+            seed_pose = box_aligned_pose(camera, model, init_pose, box) if box is not None else init_pose
+            obs = segment_object(image, camera, model, seed_pose, renderer, box, max_side_px=segment_max_side_px)
         ev = gather_evidence(obs, box, n_points)
     except FineposeError as exc:
         return failed(str(exc))

@@ -23,6 +23,17 @@ def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.column_stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]])
 
 
+def projected_box(pose, K: np.ndarray, points: np.ndarray) -> list[float] | None:
+    """BOP box ``[x, y, w, h]`` (px) of model ``points`` (N, 3) projected at ``pose`` (a
+    :class:`~finepose.geometry.pose.Pose`); None when any lies behind the camera."""
+    p = pose.apply(points)
+    if (p[:, 2] <= 1.0).any():
+        return None
+    uv = project_points(p, K)
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    return [float(lo[0]), float(lo[1]), float(hi[0] - lo[0]), float(hi[1] - lo[1])]
+
+
 def backproject(uv: np.ndarray, depth_mm: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pixels (N, 2) with depths z (N,) in mm -> camera-frame points (N, 3)."""
     uv = np.asarray(uv, dtype=np.float64)
