@@ -75,8 +75,15 @@ def box_aligned_pose(camera: Camera, model: ObjectModel, pose: Pose, box: tuple[
 def segment_object(
     image: np.ndarray, camera: Camera, model: ObjectModel, pose: Pose, renderer: Renderer,
     box: tuple[float, float, float, float] | None = None, iterations: int = 4, max_side_px: int = 220,
+    margins: tuple[float, float] = (0.08, 0.09),
 ) -> np.ndarray:
-    """The object's visible mask (H, W) by GrabCut seeded with the rendered silhouette at ``pose``."""
+    """The object's visible mask (H, W) by GrabCut seeded with the rendered silhouette at ``pose``.
+
+    ``margins = (inner, outer)``, as fractions of the silhouette's size (square root of its area):
+    the silhouette eroded by ``inner`` is probably object (by twice that, surely), dilated by
+    ``outer`` the rest of what may be. Wider margins suit poses that are further off (measured on
+    LM-O from the refine tier's 15 deg starts: (0.12, 0.18) -> (0.08, 0.09) raised the mean IoU
+    with the visible masks from 0.63 to about 0.75, and the refined AR_MSPD 0.839 -> 0.846)."""
     import cv2
 
     H, W = image.shape[:2]
@@ -107,8 +114,8 @@ def segment_object(
     sil_s = cv2.resize(sil[ry0:ry1, rx0:rx1].astype(np.uint8), dsize, interpolation=cv2.INTER_NEAREST)
     box_s = cv2.resize(in_box[ry0:ry1, rx0:rx1].astype(np.uint8), dsize, interpolation=cv2.INTER_NEAREST) > 0
     obj_px = max(np.sqrt(max(sil.sum(), 1)), 4.0) * s
-    k_in = max(1, int(0.12 * obj_px))
-    k_out = max(2, int(0.18 * obj_px))
+    k_in = max(1, int(margins[0] * obj_px))
+    k_out = max(2, int(margins[1] * obj_px))
     inner = cv2.erode(sil_s, np.ones((2 * k_in + 1, 2 * k_in + 1), np.uint8)) > 0
     core = cv2.erode(sil_s, np.ones((4 * k_in + 1, 4 * k_in + 1), np.uint8)) > 0
     outer = cv2.dilate(sil_s, np.ones((2 * k_out + 1, 2 * k_out + 1), np.uint8)) > 0

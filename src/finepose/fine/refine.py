@@ -140,6 +140,7 @@ def refine(
     photometric: bool = True,
     box_term: bool = True,
     segment_max_side_px: int = 220,
+    segment_margins: tuple[float, float] = (0.08, 0.09),
     other_starts: Sequence[Pose] = (),
     screen_iterations: int = 8,
     init_joints: Mapping[str, float] | None = None,
@@ -169,6 +170,9 @@ def refine(
         photometric: for models with colours, also compare the image inside the silhouette with
             the model's colours under a Lambertian light fitted each round, in LM-ICP: it settles
             rotations that leave the outline unchanged.
+        segment_max_side_px, segment_margins: without a mask, the object is segmented at most
+            this size, seeded with the silhouette within these margins (see
+            :func:`~finepose.fine.evidence.segment_object`; wider for starts further off).
         box_term: with ``box`` and no given mask, pull the projected silhouette's extremes to its
             four sides in LM-ICP (robustly, so that a side hidden by an occluder pulls little). A
             given mask's contour holds the box exactly already (measured: adding the term there
@@ -208,7 +212,8 @@ def refine(
             obs = np.asarray(mask, bool)
         else:
             seed_pose = box_aligned_pose(camera, model, init_pose, box) if box is not None else init_pose
-            obs = segment_object(image, camera, model, seed_pose, renderer, box, max_side_px=segment_max_side_px)
+            obs = segment_object(image, camera, model, seed_pose, renderer, box, max_side_px=segment_max_side_px,
+                                 margins=segment_margins)
         ev = gather_evidence(obs, box, n_points)
     except FineposeError as exc:
         return failed(str(exc))
@@ -231,7 +236,8 @@ def refine(
     for rnd in range(rounds):
         if rnd > 0:
             try:  # re-segment with the refined silhouette as the prior
-                ev = gather_evidence(segment_object(image, camera, model, best_pose, renderer, box, max_side_px=segment_max_side_px), box, n_points)
+                ev = gather_evidence(segment_object(image, camera, model, best_pose, renderer, box, max_side_px=segment_max_side_px,
+                                                    margins=segment_margins), box, n_points)
             except FineposeError:
                 break
             starts = [best_pose]
