@@ -186,13 +186,12 @@ class EdgeMap:
         import cv2
 
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
-        if window is not None:
-            H, W = gray.shape
-            x0, y0, x1, y1 = max(window[0], 0), max(window[1], 0), min(window[2], W), min(window[3], H)
-            sub = np.zeros_like(gray)
-            sub[y0:y1, x0:x1] = gray[y0:y1, x0:x1]
-            gray = sub
-        gray = cv2.GaussianBlur(gray, (0, 0), 1.0)
+        H, W = gray.shape
+        x0, y0, x1, y1 = (0, 0, W, H) if window is None else (max(window[0], 0), max(window[1], 0), min(window[2], W), min(window[3], H))
+        x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
+        self.shape = (H, W)
+        self.offset = np.array([x0, y0])
+        gray = cv2.GaussianBlur(np.ascontiguousarray(gray[y0:y1, x0:x1]), (0, 0), 1.0)
         edges = cv2.Canny(gray, low, high, L2gradient=True)
         gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
         gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
@@ -206,20 +205,23 @@ class EdgeMap:
         self.label_xy[labels[ys, xs]] = np.column_stack([xs, ys])
         self.labels = labels
         self.edges = edges > 0
+        if not ys.size:
+            self.dist[:] = np.inf  # no edge anywhere (the labels then point nowhere)
         self._trees: dict[tuple[int, int, int, int], tuple] = {}
 
     def points_in(self, x0: int, y0: int, x1: int, y1: int, angle_weight_px: float = 6.0):
-        """Edge pixels of a window as a k-d tree over (x, y, a cos 2n, a sin 2n) with n the edge
-        normal angle (edges have no direction, hence the doubled angle). Returns (tree, points,
-        normals); cached per window."""
+        """Edge pixels of a window (image coordinates) as a k-d tree over (x, y, a cos 2n, a sin 2n)
+        with n the edge normal angle (edges have no direction, hence the doubled angle). Returns
+        (tree, points, normals); cached per window."""
         key = (x0, y0, x1, y1)
         if key not in self._trees:
-            H, W = self.edges.shape
-            x0c, y0c, x1c, y1c = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
-            ys, xs = np.nonzero(self.edges[y0c:y1c, x0c:x1c])
+            ox, oy = self.offset
+            h, w = self.edges.shape
+            x0c, y0c, x1c, y1c = max(x0 - ox, 0), max(y0 - oy, 0), min(x1 - ox, w), min(y1 - oy, h)
+            ys, xs = np.nonzero(self.edges[y0c:max(y1c, y0c), x0c:max(x1c, x0c)])
             xs, ys = xs + x0c, ys + y0c
             a = self.angle[ys, xs]
-            pts = np.column_stack([xs + 0.5, ys + 0.5])
+            pts = np.column_stack([xs + ox + 0.5, ys + oy + 0.5])
             normals = np.column_stack([np.cos(a), np.sin(a)])
             feat = np.column_stack([pts, angle_weight_px * np.cos(2 * a), angle_weight_px * np.sin(2 * a)])
             from scipy.spatial import cKDTree
@@ -232,9 +234,9 @@ class EdgeMap:
         ``max_angle_deg`` of the point's normal (either sign)."""
         if len(points) == 0:
             return 0.0
-        H, W = self.dist.shape
-        ij = np.floor(points).astype(int)
-        ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < W) & (ij[:, 1] < H)
+        h, w = self.dist.shape
+        ij = np.floor(points).astype(int) - self.offset
+        ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
         hit = np.zeros(len(points), bool)
         ii = ij[ok]
         near = self.dist[ii[:, 1], ii[:, 0]] <= radius_px
@@ -248,12 +250,17 @@ class EdgeMap:
 
 class PhotoImage:
     """The image blurred (``sigma_px``) as float RGB with its spatial gradients, sampled with
-    bilinear interpolation: the photometric evidence for models with colours."""
+    bilinear interpolation: the photometric evidence for models with colours. ``window = (x0, y0,
+    x1, y1)`` limits the work to that part of the image (samples outside it repeat its border)."""
 
-    def __init__(self, image: np.ndarray, sigma_px: float = 2.0):
+    def __init__(self, image: np.ndarray, sigma_px: float = 2.0, window: tuple[int, int, int, int] | None = None):
         import cv2
 
-        img = cv2.GaussianBlur(image.astype(np.float32), (0, 0), sigma_px)
+        H, W = image.shape[:2]
+        x0, y0, x1, y1 = (0, 0, W, H) if window is None else (max(window[0], 0), max(window[1], 0), min(window[2], W), min(window[3], H))
+        x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
+        self.offset = np.array([x0, y0], np.float32)
+        img = cv2.GaussianBlur(image[y0:y1, x0:x1].astype(np.float32), (0, 0), sigma_px)
         self.img = img
         self.gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3) / 8.0
         self.gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3) / 8.0
@@ -263,7 +270,7 @@ class PhotoImage:
         import cv2
 
         # Pixel (i, j) has its centre at (i + 0.5, j + 0.5): remap samples at integer centres.
-        mx = (uv[:, 0] - 0.5).astype(np.float32).reshape(1, -1)
-        my = (uv[:, 1] - 0.5).astype(np.float32).reshape(1, -1)
+        mx = (uv[:, 0] - 0.5 - self.offset[0]).astype(np.float32).reshape(1, -1)
+        my = (uv[:, 1] - 0.5 - self.offset[1]).astype(np.float32).reshape(1, -1)
         out = [cv2.remap(a, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3) for a in (self.img, self.gx, self.gy)]
         return out[0], out[1], out[2]

@@ -18,43 +18,44 @@ from finepose.fine.lm_icp import ImageEvidence, IcpResult, lm_icp
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose
 from finepose.models.object_model import ObjectModel
-from finepose.render.contour import model_contour, tangent_angles
+from finepose.render.contour import contour_from_render, model_contour, tangent_angles
 from finepose.render.renderer import Renderer, default_renderer
 
 SOURCES = ("bhog", "shape-context", "chamfer")
 
 
-def silhouette_iou(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, mask: np.ndarray) -> float:
-    """IoU of the model's rendered silhouette at ``pose`` with an observed mask (H, W)."""
-    res, (x0, y0) = renderer.render_window(camera, model, pose, margin_px=1)
+def _window_iou(res, offset: tuple[int, int], mask: np.ndarray) -> float:
+    """IoU of a window render's silhouette (top-left pixel ``offset``) with a mask (H, W)."""
+    x0, y0 = offset
     H, W = mask.shape
-    sil = np.zeros((H, W), bool)
-    ix0, iy0 = max(x0, 0), max(y0, 0)
-    ix1, iy1 = min(x0 + res.mask.shape[1], W), min(y0 + res.mask.shape[0], H)
-    if ix1 > ix0 and iy1 > iy0:
-        sil[iy0:iy1, ix0:ix1] = res.mask[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] > 0
-    inter = np.logical_and(sil, mask).sum()
-    union = np.logical_or(sil, mask).sum()
+    h, w = res.mask.shape
+    ix0, iy0, ix1, iy1 = max(x0, 0), max(y0, 0), min(x0 + w, W), min(y0 + h, H)
+    sil = res.mask[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] > 0 if (ix1 > ix0 and iy1 > iy0) else np.zeros((0, 0), bool)
+    inter = int(np.logical_and(sil, mask[iy0:iy1, ix0:ix1]).sum()) if sil.size else 0
+    union = int(mask.sum()) + int(sil.sum()) - inter  # in the image: no mask can show what is off it
     return float(inter / union) if union else 0.0
 
 
-def edge_support(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, edges: EdgeMap, n_points: int = 120) -> float:
-    """Share of the model's projected silhouette contour at ``pose`` that an image edge backs."""
+def silhouette_iou(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, mask: np.ndarray) -> float:
+    """IoU of the model's rendered silhouette at ``pose`` with an observed mask (H, W)."""
+    res, offset = renderer.render_window(camera, model, pose, margin_px=1)
+    return _window_iou(res, offset, mask)
+
+
+def _fit(renderer, camera, model, pose, mask, edges, n_points: int = 120):
+    """(combined score, silhouette IoU with the mask, edge support, model contour or None) from one
+    render: the combination ranks hypotheses and is the confidence reported; edge support is the
+    share of the silhouette's contour that an image edge running the same way backs."""
+    res, offset = renderer.render_window(camera, model, pose, margin_px=1)
+    iou = _window_iou(res, offset, mask)
     try:
-        c = model_contour(renderer, camera, model, pose, n_points)
+        c = contour_from_render(res, offset, camera, pose, n_points, model.name)
     except FineposeError:
-        return 0.0
+        return 0.5 * iou, iou, 0.0, None
     normals = np.column_stack([np.sin(c.tangents), -np.cos(c.tangents)])
     vis = ~c.occluded
-    return edges.support(c.points[vis], normals[vis])
-
-
-def fit_score(renderer, camera, model, pose, mask, edges) -> tuple[float, float, float]:
-    """(combined score, silhouette IoU with the mask, edge support): the combination ranks
-    hypotheses and is the confidence reported."""
-    iou = silhouette_iou(renderer, camera, model, pose, mask)
-    sup = edge_support(renderer, camera, model, pose, edges)
-    return 0.5 * (iou + sup), iou, sup
+    sup = edges.support(c.points[vis], normals[vis])
+    return 0.5 * (iou + sup), iou, sup, c
 
 
 def shading_agreement(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, image: np.ndarray) -> float:
@@ -221,16 +222,17 @@ def refine(
     info: dict[str, Any] = {}
     ys, xs = np.nonzero(ev.mask)
     span = int(max(np.ptp(xs), np.ptp(ys))) + 1
-    edges = EdgeMap(image, window=(int(xs.min()) - span, int(ys.min()) - span, int(xs.max()) + span, int(ys.max()) + span))
+    window = (int(xs.min()) - span, int(ys.min()) - span, int(xs.max()) + span, int(ys.max()) + span)
+    edges = EdgeMap(image, window=window)
     full_model, model = model, model.proxy()  # silhouettes are rendered many times: a lighter mesh
-    photo = PhotoImage(image) if (photometric and model.has_color) else None
+    photo = PhotoImage(image, window=window) if (photometric and model.has_color) else None
     prior = None
     if init_uncertainty is not None:
         r_deg, xy_frac, z_frac = init_uncertainty
         prior = (np.radians(r_deg), xy_frac * model.diameter_mm, z_frac * float(init_pose.t[2]))
-    init_score = fit_score(renderer, camera, model, init_pose, ev.mask, edges)
+    init_score = _fit(renderer, camera, model, init_pose, ev.mask, edges, n_points)
     rounds = 1 if mask is not None else max(1, segment_rounds)
-    best_pose, best_fit, best_score = init_pose, None, -1.0
+    best_pose, best_fit, best_score, best_contour = init_pose, None, -1.0, None
     total_iters = 0
     starts = (_hypotheses(init_pose, model, spread_deg) if hypotheses else [init_pose]) + list(other_starts)
     for rnd in range(rounds):
@@ -256,11 +258,11 @@ def refine(
                          edges=edges if interior_edges else None, photo=photo,
                          box=box if (box_term and mask is None) else None)
             total_iters += fit.iterations
-            screened.append((fit_score(renderer, camera, model, fit.pose, ev.mask, edges)[0], k, fit))
+            screened.append((_fit(renderer, camera, model, fit.pose, ev.mask, edges, n_points), k, fit))
         if not screened:
             return failed("the model contour could not be matched to the image (it projects outside the view)")
-        screened.sort(key=lambda x: -x[0])
-        score, k_best, fit = screened[0]
+        screened.sort(key=lambda x: -x[0][0])
+        scored, k_best, fit = screened[0]
         if rnd == 0:
             info["start"] = k_best
         if len(starts) > 1:  # finish the best screened start
@@ -268,22 +270,20 @@ def refine(
                          edges=edges if interior_edges else None, photo=photo,
                          box=box if (box_term and mask is None) else None)
             total_iters += fit.iterations
-            score = fit_score(renderer, camera, model, fit.pose, ev.mask, edges)[0]
+            scored = _fit(renderer, camera, model, fit.pose, ev.mask, edges, n_points)
+        score = scored[0]
         if score >= best_score or rnd > 0:
-            best_pose, best_fit, best_score = fit.pose, fit, score
+            best_pose, best_fit, best_score, best_contour = fit.pose, fit, score, scored[3]
         info["round_scores"] = info.get("round_scores", []) + [score]
 
     info["init_score"] = init_score[0]
     if best_score < init_score[0] - 0.02:
         # The refinement explains the image worse than where it started: keep the start.
         info["rejected_refinement_score"] = best_score
-        best_pose, best_score = init_pose, init_score[0]
+        best_pose, best_score, best_contour = init_pose, init_score[0], init_score[3]
     re = rmse = float("nan")
-    try:
-        mc = model_contour(renderer, camera, model, best_pose, n_points)
-        re, rmse = contour_re_rmse(mc.points, ev.sampled.points[~ev.sampled.occluded], ~mc.occluded)
-    except FineposeError:
-        pass
+    if best_contour is not None:
+        re, rmse = contour_re_rmse(best_contour.points, ev.sampled.points[~ev.sampled.occluded], ~best_contour.occluded)
     model = full_model
     return Estimate(
         obj_id=model.obj_id, pose=best_pose, score=float(best_score), time_s=time.perf_counter() - t0,
