@@ -30,8 +30,8 @@ from finepose.models.articulated import ArticulatedModel
 from finepose.render.contour import _oriented, _outer_boundary, resample_closed, tangent_angles
 from finepose.render.renderer import RenderResult, Renderer, default_renderer
 
-# Wider segmentation margins than a rigid object's: the links' silhouettes move with the joints too
-# (the margins these figures were measured with).
+# Wider segmentation margins and more GrabCut iterations than a rigid object's: the links'
+# silhouettes move with the joints too (the settings these figures were measured with).
 ARTICULATED_MARGINS = (0.12, 0.18)
 
 
@@ -240,7 +240,7 @@ def refine_articulated(
             obs = np.asarray(mask, bool)
         else:
             posed = model.posed(q0)
-            obs = segment_object(image, camera, posed, init_pose, renderer, bx, margins=ARTICULATED_MARGINS)
+            obs = segment_object(image, camera, posed, init_pose, renderer, bx, margins=ARTICULATED_MARGINS, iterations=4)
             renderer.forget(posed)
         ev = gather_evidence(obs, bx, n_points)
     except FineposeError as exc:
@@ -262,7 +262,7 @@ def refine_articulated(
         # Cut the object out again with the refined silhouette as the seed, and align once more.
         try:
             posed = model.posed(best.extra["joints"])
-            obs = segment_object(image, camera, posed, best.pose, renderer, bx, margins=ARTICULATED_MARGINS)
+            obs = segment_object(image, camera, posed, best.pose, renderer, bx, margins=ARTICULATED_MARGINS, iterations=4)
             renderer.forget(posed)
             ev2 = gather_evidence(obs, bx, n_points)
             again = _align(image, camera, model, best.pose, best.extra["joints"], ev2, renderer, n_points, rounds,

@@ -74,7 +74,7 @@ def box_aligned_pose(camera: Camera, model: ObjectModel, pose: Pose, box: tuple[
 
 def segment_object(
     image: np.ndarray, camera: Camera, model: ObjectModel, pose: Pose, renderer: Renderer,
-    box: tuple[float, float, float, float] | None = None, iterations: int = 4, max_side_px: int = 220,
+    box: tuple[float, float, float, float] | None = None, iterations: int = 2, max_side_px: int = 220,
     margins: tuple[float, float] = (0.08, 0.09),
 ) -> np.ndarray:
     """The object's visible mask (H, W) by GrabCut seeded with the rendered silhouette at ``pose``.

@@ -142,6 +142,7 @@ def refine(
     box_term: bool = True,
     segment_max_side_px: int = 220,
     segment_margins: tuple[float, float] = (0.08, 0.09),
+    segment_iterations: int = 2,
     other_starts: Sequence[Pose] = (),
     screen_iterations: int = 8,
     init_joints: Mapping[str, float] | None = None,
@@ -171,9 +172,11 @@ def refine(
         photometric: for models with colours, also compare the image inside the silhouette with
             the model's colours under a Lambertian light fitted each round, in LM-ICP: it settles
             rotations that leave the outline unchanged.
-        segment_max_side_px, segment_margins: without a mask, the object is segmented at most
-            this size, seeded with the silhouette within these margins (see
-            :func:`~finepose.fine.evidence.segment_object`; wider for starts further off).
+        segment_max_side_px, segment_margins, segment_iterations: without a mask, the object is
+            segmented at most this size, seeded with the silhouette within these margins, by so
+            many GrabCut iterations (see :func:`~finepose.fine.evidence.segment_object`; wider
+            margins for starts further off; on LM-O from 15 deg starts, 2 iterations gave AR_MSPD
+            0.850 against 0.846 with 4, and 15% less time).
         box_term: with ``box`` and no given mask, pull the projected silhouette's extremes to its
             four sides in LM-ICP (robustly, so that a side hidden by an occluder pulls little). A
             given mask's contour holds the box exactly already (measured: adding the term there
@@ -214,7 +217,7 @@ def refine(
         else:
             seed_pose = box_aligned_pose(camera, model, init_pose, box) if box is not None else init_pose
             obs = segment_object(image, camera, model, seed_pose, renderer, box, max_side_px=segment_max_side_px,
-                                 margins=segment_margins)
+                                 margins=segment_margins, iterations=segment_iterations)
         ev = gather_evidence(obs, box, n_points)
     except FineposeError as exc:
         return failed(str(exc))
@@ -239,7 +242,7 @@ def refine(
         if rnd > 0:
             try:  # re-segment with the refined silhouette as the prior
                 ev = gather_evidence(segment_object(image, camera, model, best_pose, renderer, box, max_side_px=segment_max_side_px,
-                                                    margins=segment_margins), box, n_points)
+                                                    margins=segment_margins, iterations=segment_iterations), box, n_points)
             except FineposeError:
                 break
             starts = [best_pose]
