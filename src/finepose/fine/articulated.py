@@ -109,7 +109,7 @@ def silhouette_iou_articulated(renderer: Renderer, camera: Camera, model: Articu
 
 
 def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px,
-           rigid_rounds, t0) -> Estimate:
+           rigid_rounds, t0, outside_falloff: float = 2.0) -> Estimate:
     """One alignment from (``init_pose``, ``q0``) on the evidence ``ev`` (see :func:`refine_articulated`)."""
     from finepose.fine.lm_icp import ImageEvidence
 
@@ -157,11 +157,20 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
         if len(tgt) < 8:
             break
         base_pose, base_q = pose, qv.copy()
+        # As in lm_icp: a residual that puts the model outside the observed outline (an occluder,
+        # or another link in front, explains it) fades beyond the Huber band; one that leaves
+        # observed pixels outside the model does not. Positive residuals are the first kind (both
+        # directions are measured along the observed outline's outward normal).
+        r0 = np.einsum("ij,ij->i", _project(camera, base_pose, model, base_q, link, p_link) - tgt, nrm)
+        w_out = np.ones(len(r0))
+        band = max(huber_px, 1.5 * 1.4826 * float(np.median(np.abs(r0))))  # the round's inlier band
+        far = r0 > band
+        w_out[far] = (band / r0[far]) ** (0.5 * outside_falloff)
 
         def residuals(x: np.ndarray) -> np.ndarray:
             p = _apply(base_pose, x[:6])
             uv = _project(camera, p, model, x[6:] if free else base_q, link, p_link)
-            r = np.einsum("ij,ij->i", uv - tgt, nrm) / np.sqrt(len(tgt))
+            r = w_out * np.einsum("ij,ij->i", uv - tgt, nrm) / np.sqrt(len(tgt))
             if prior is not None:
                 # Prior on the initial pose (not the round's start), on rotation and translation.
                 dR = p.R @ init_pose.R.T
@@ -208,6 +217,7 @@ def refine_articulated(
     restart_below: float = 0.95,
     restart_deg: float = 20.0,
     segment_rounds: int = 2,
+    outside_falloff: float = 2.0,
 ) -> Estimate:
     """Recover the pose and joint values of an articulated ``model`` in ``image`` from an initial
     pose and configuration (default: every joint at 0 or mid-range).
@@ -219,7 +229,9 @@ def refine_articulated(
     silhouette IoU with the mask is below ``restart_below``, the alignment restarts with each joint
     in turn moved by +-``restart_deg`` (prismatic: 20% of its range) and the best fit is kept.
     Returns an :class:`Estimate` whose ``extra["joints"]`` holds the joint values (rad / mm) and
-    ``score`` the silhouette IoU with the object's mask.
+    ``score`` the silhouette IoU with the object's mask. ``outside_falloff``: residuals that put the
+    model outside the observed outline fade beyond the Huber band as in
+    :func:`~finepose.fine.lm_icp.lm_icp` (0: both sides alike).
     """
     from finepose.fine.evidence import gather_evidence, segment_object
 
@@ -245,7 +257,7 @@ def refine_articulated(
         ev = gather_evidence(obs, bx, n_points)
     except FineposeError as exc:
         return failed(str(exc))
-    args = (ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px, rigid_rounds, t0)
+    args = (ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px, rigid_rounds, t0, outside_falloff)
     best = _align(image, camera, model, init_pose, q0, *args)
     if joints and model.joints and best.ok and best.score < restart_below:
         for j in model.joints:
@@ -266,7 +278,7 @@ def refine_articulated(
             renderer.forget(posed)
             ev2 = gather_evidence(obs, bx, n_points)
             again = _align(image, camera, model, best.pose, best.extra["joints"], ev2, renderer, n_points, rounds,
-                           init_uncertainty, joints, huber_px, 0, t0)
+                           init_uncertainty, joints, huber_px, 0, t0, outside_falloff)
             if again.ok:
                 best = again
         except FineposeError:
