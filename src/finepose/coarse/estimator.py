@@ -126,8 +126,10 @@ class PipelineEstimator(NearestExemplarEstimator):
             return Estimate(target.obj_id, None, failed="no exemplar of this object in the library")
         # Every hypothesis starts one refinement (each aligned briefly, the best fit finished); the
         # box is the object's exact visible box here, so the refinement's box term holds it.
+        # Coarse poses are further off than the refine tier's starts: the segmentation's wider margins.
         best = refine(image, camera, target.model, hyps[0].pose, mask=target.mask, box=target.box, features=self.features,
-                      init_uncertainty=(30.0, 0.3, 0.3), other_starts=[h.pose for h in hyps[1:]])
+                      init_uncertainty=(30.0, 0.3, 0.3), other_starts=[h.pose for h in hyps[1:]],
+                      segment_margins=(0.12, 0.18), segment_iterations=4)
         if not best.ok:
             best.time_s = time.perf_counter() - t0
             return best
