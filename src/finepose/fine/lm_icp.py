@@ -418,14 +418,15 @@ def lm_icp(
 
         H = np.zeros((6, 6))
         g = np.zeros(6)
+        old_cost = 0.0  # cost(pose), from the residuals at hand
         for fn, wt in terms:
             rr, JJ = fn(pose)
             H += JJ.T @ (wt[:, None] * JJ)
             g += JJ.T @ (wt * rr)
+            old_cost += float(np.sum(wt * rr**2))
         err = float(np.sum(w_m * np.abs(r_m)) / max(np.sum(w_m), 1e-9))
         trace.append(err)
         inlier = float(ok.mean())
-        old_cost = cost(pose)
         improved = False
         for _ in range(8):
             A = H + lam * np.diag(np.diag(H) + 1e-9)
