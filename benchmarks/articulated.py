@@ -31,7 +31,7 @@ def main() -> None:
     from finepose.evaluate.bench import perturb_pose
     from finepose.evaluate.metrics import rotation_error_deg
     from finepose.fine.articulated import refine_articulated, render_articulated
-    from finepose.geometry import Camera, Pose, Viewpoint, viewpoint_to_pose
+    from finepose.geometry import Camera, Viewpoint, viewpoint_to_pose
     from finepose.models.articulated import load_urdf
     from finepose.render.renderer import default_renderer
 
