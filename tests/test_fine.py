@@ -212,11 +212,12 @@ def test_proxy_mesh_keeps_the_outline(renderer, camera, lmo_models):
     assert np.logical_and(a, b).sum() / np.logical_or(a, b).sum() > 0.97
 
 
-def test_rotation_log_matches_scipy():
-    from finepose.fine.lm_icp import rotation_log
+def test_rotation_log_and_exp_match_scipy():
+    from finepose.geometry.pose import rotation_exp, rotation_log
 
     for v in ([0.0, 0.0, 0.0], [1e-8, 0, 0], [0.3, -0.2, 0.1], [0.0, 2.5, 1.0], [0.0, 0.0, np.pi - 1e-6]):
         R = Rotation.from_rotvec(v).as_matrix()
+        np.testing.assert_allclose(rotation_exp(v), R, atol=1e-12)
         np.testing.assert_allclose(rotation_log(R), Rotation.from_matrix(R).as_rotvec(), atol=1e-6)
 
 

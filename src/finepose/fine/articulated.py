@@ -19,12 +19,11 @@ from typing import Mapping, Sequence
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from finepose.errors import FineposeError
 from finepose.estimate import Estimate
 from finepose.geometry.camera import Camera
-from finepose.geometry.pose import Pose
+from finepose.geometry.pose import Pose, rotation_exp, rotation_log
 from finepose.geometry.projection import backproject
 from finepose.models.articulated import ArticulatedModel
 from finepose.render.contour import _oriented, _outer_boundary, resample_closed, tangent_angles
@@ -86,18 +85,22 @@ def articulated_contour(renderer: Renderer, camera: Camera, model: ArticulatedMo
     return LinkContour(pts, tangent_angles(pts, 2), lf, p3, outside)
 
 
-def _project(camera: Camera, pose: Pose, model: ArticulatedModel, q: np.ndarray, link: np.ndarray, p_link: np.ndarray) -> np.ndarray:
+def _project(camera: Camera, R: np.ndarray, t: np.ndarray, model: ArticulatedModel, q: np.ndarray, link: np.ndarray,
+             p_link: np.ndarray) -> np.ndarray:
+    """Pixels of link-frame points ``p_link`` (N, 3) of links ``link`` (N,) at the object pose (R, t)
+    and joint values ``q``."""
     T = model.link_transforms(model.q_dict(q))
     out = np.empty_like(p_link)
     for k, lk in enumerate(model.links):
         sel = link == k
         if sel.any():
             out[sel] = p_link[sel] @ T[lk][:3, :3].T + T[lk][:3, 3]
-    return camera.project(pose.apply(out))
+    return camera.project(out @ R.T + t)
 
 
-def _apply(pose: Pose, x: np.ndarray) -> Pose:
-    return Pose(Rotation.from_rotvec(x[:3]).as_matrix() @ pose.R, pose.t + x[3:6])
+def _apply(pose: Pose, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of ``pose`` updated by ``x = (w rad, v mm, ...)``: ``R' = exp(w) R``, ``t' = t + v``."""
+    return rotation_exp(x[:3]) @ pose.R, pose.t + x[3:6]
 
 
 def silhouette_iou_articulated(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose,
@@ -161,21 +164,20 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
         # or another link in front, explains it) fades beyond the Huber band; one that leaves
         # observed pixels outside the model does not. Positive residuals are the first kind (both
         # directions are measured along the observed outline's outward normal).
-        r0 = np.einsum("ij,ij->i", _project(camera, base_pose, model, base_q, link, p_link) - tgt, nrm)
+        r0 = np.einsum("ij,ij->i", _project(camera, base_pose.R, base_pose.t, model, base_q, link, p_link) - tgt, nrm)
         w_out = np.ones(len(r0))
         band = max(huber_px, 1.5 * 1.4826 * float(np.median(np.abs(r0))))  # the round's inlier band
         far = r0 > band
         w_out[far] = (band / r0[far]) ** (0.5 * outside_falloff)
 
         def residuals(x: np.ndarray) -> np.ndarray:
-            p = _apply(base_pose, x[:6])
-            uv = _project(camera, p, model, x[6:] if free else base_q, link, p_link)
+            R, t = _apply(base_pose, x[:6])
+            uv = _project(camera, R, t, model, x[6:] if free else base_q, link, p_link)
             r = w_out * np.einsum("ij,ij->i", uv - tgt, nrm) / np.sqrt(len(tgt))
             if prior is not None:
                 # Prior on the initial pose (not the round's start), on rotation and translation.
-                dR = p.R @ init_pose.R.T
-                w = Rotation.from_matrix(dR).as_rotvec()
-                dt = p.t - init_pose.t
+                w = rotation_log(R @ init_pose.R.T)
+                dt = t - init_pose.t
                 r = np.concatenate([r, np.concatenate([w, dt]) / prior / np.sqrt(2.0)])
             return r
 
@@ -186,10 +188,10 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
         x0 = np.clip(x0, bounds[0] + 1e-12, bounds[1] - 1e-12)
         sol = least_squares(residuals, x0, bounds=bounds, loss="huber", f_scale=huber_px / np.sqrt(len(tgt)), max_nfev=40,
                             x_scale=np.concatenate([[0.05] * 3, [2.0] * 3, [0.1] * (len(x0) - 6)]))
-        pose = _apply(base_pose, sol.x[:6])
+        pose = Pose(*_apply(base_pose, sol.x[:6]))
         if free and nq:
             qv = sol.x[6:]
-        r_px = np.abs(np.einsum("ij,ij->i", _project(camera, pose, model, qv, link, p_link) - tgt, nrm))
+        r_px = np.abs(np.einsum("ij,ij->i", _project(camera, pose.R, pose.t, model, qv, link, p_link) - tgt, nrm))
         trace.append(float(np.mean(np.minimum(r_px, 3 * huber_px))))
         if rnd >= rigid_rounds + 3 and abs(trace[-2] - trace[-1]) < 0.02:
             break

@@ -15,10 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from finepose.geometry.camera import Camera
-from finepose.geometry.pose import Pose
+from finepose.geometry.pose import Pose, rotation_exp, rotation_log
 from finepose.models.object_model import ObjectModel
 from finepose.render.contour import Contour
 from finepose.render.renderer import Renderer
@@ -64,22 +63,9 @@ class ImageEvidence:
         return idx, d
 
 
-def rotation_log(R: np.ndarray) -> np.ndarray:
-    """Rotation vector of a rotation matrix (closed form; fast for the small angles of a prior)."""
-    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    angle = np.arccos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if angle < 1e-6:
-        return 0.5 * w
-    if np.pi - angle < 1e-4:
-        return Rotation.from_matrix(R).as_rotvec()  # near a half turn the closed form loses the axis
-    return angle / (2.0 * np.sin(angle)) * w
-
-
 def apply_update(pose: Pose, delta: np.ndarray) -> Pose:
     """``R' = exp(w) R``, ``t' = t + v`` for ``delta = (w (rad), v (mm))``."""
-    dR = Rotation.from_rotvec(delta[:3]).as_matrix()
-    return Pose(dR @ pose.R, pose.t + delta[3:])
+    return Pose(rotation_exp(delta[:3]) @ pose.R, pose.t + delta[3:])
 
 
 def project_with_jacobian(camera: Camera, pose: Pose, pts_model: np.ndarray, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:

@@ -20,6 +20,29 @@ def nearest_rotation(M: np.ndarray) -> np.ndarray:
     return U @ D @ Vt
 
 
+def rotation_exp(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector ``w`` (3,), radians (Rodrigues; a closed form that hot
+    loops call far faster than SciPy's ``Rotation``)."""
+    w = np.asarray(w, dtype=np.float64)
+    theta = float(np.sqrt(w @ w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if theta < 1e-8:
+        return np.eye(3) + K + 0.5 * (K @ K)
+    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta**2) * (K @ K)
+
+
+def rotation_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (radians) of a rotation matrix (closed form; fast for small angles)."""
+    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-6:
+        return 0.5 * w
+    if np.pi - angle < 1e-4:
+        return Rotation.from_matrix(R).as_rotvec()  # near a half turn the closed form loses the axis
+    return angle / (2.0 * np.sin(angle)) * w
+
+
 def check_rotation(R: Any, name: str = "pose", tol: float = _ROT_TOL) -> np.ndarray:
     """Return ``R`` as a clean 3x3 rotation, or raise a one-line error saying why it is not one."""
     try:

@@ -14,9 +14,9 @@ from pathlib import Path
 from typing import Mapping
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from finepose.errors import FineposeError
+from finepose.geometry.pose import rotation_exp
 from finepose.models.object_model import ObjectModel
 
 JOINT_TYPES = ("revolute", "prismatic")
@@ -40,7 +40,7 @@ class Joint:
     def motion(self, value: float) -> np.ndarray:
         T = np.eye(4)
         if self.type == "revolute":
-            T[:3, :3] = Rotation.from_rotvec(self.axis * value).as_matrix()
+            T[:3, :3] = rotation_exp(self.axis * value)
         else:
             T[:3, 3] = self.axis * value
         return T
