@@ -20,6 +20,11 @@ from finepose.render.contour import Contour, mask_contour
 from finepose.render.renderer import Renderer
 
 MIN_MASK_PX = 30
+# GrabCut seed margins and iterations for starts further off than the refine tier's 15 deg (coarse
+# poses, articulated objects whose links move with their joints too): the settings those figures
+# were measured with.
+WIDE_SEED_MARGINS = (0.12, 0.18)
+WIDE_SEED_ITERATIONS = 4
 
 
 @dataclass
@@ -70,6 +75,12 @@ def box_aligned_pose(camera: Camera, model: ObjectModel, pose: Pose, box: tuple[
     dy = shift(by, by + bh, pb[1], pb[1] + pb[3])
     z = float(pose.t[2])
     return Pose(pose.R, pose.t + np.array([dx * z / camera.fx, dy * z / camera.fy, 0.0]))
+
+
+def _clip_window(window: tuple[int, int, int, int] | None, W: int, H: int) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)`` cut to a W x H image (the whole image for None), at least 1 px wide."""
+    x0, y0, x1, y1 = (0, 0, W, H) if window is None else (max(window[0], 0), max(window[1], 0), min(window[2], W), min(window[3], H))
+    return x0, y0, max(x1, x0 + 1), max(y1, y0 + 1)
 
 
 def segment_object(
@@ -186,10 +197,7 @@ class EdgeMap:
         import cv2
 
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
-        H, W = gray.shape
-        x0, y0, x1, y1 = (0, 0, W, H) if window is None else (max(window[0], 0), max(window[1], 0), min(window[2], W), min(window[3], H))
-        x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
-        self.shape = (H, W)
+        x0, y0, x1, y1 = _clip_window(window, gray.shape[1], gray.shape[0])
         self.offset = np.array([x0, y0])
         gray = cv2.GaussianBlur(np.ascontiguousarray(gray[y0:y1, x0:x1]), (0, 0), 1.0)
         edges = cv2.Canny(gray, low, high, L2gradient=True)
@@ -256,9 +264,7 @@ class PhotoImage:
     def __init__(self, image: np.ndarray, sigma_px: float = 2.0, window: tuple[int, int, int, int] | None = None):
         import cv2
 
-        H, W = image.shape[:2]
-        x0, y0, x1, y1 = (0, 0, W, H) if window is None else (max(window[0], 0), max(window[1], 0), min(window[2], W), min(window[3], H))
-        x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
+        x0, y0, x1, y1 = _clip_window(window, image.shape[1], image.shape[0])
         self.offset = np.array([x0, y0], np.float32)
         img = cv2.GaussianBlur(image[y0:y1, x0:x1].astype(np.float32), (0, 0), sigma_px)
         self.img = img
