@@ -117,8 +117,10 @@ def test_refine_with_mask(renderer, camera, lmo_models, features):
     assert est.re < 0.02 and est.iterations > 0 and est.error_trace and est.time_s > 0
 
 
-def test_refine_segments_without_a_mask(renderer, camera, lmo_models):
-    """A coloured model on a textured background: GrabCut seeded by the initial silhouette."""
+@pytest.mark.parametrize("method", ["crf", "grabcut"])
+def test_refine_segments_without_a_mask(renderer, camera, lmo_models, method):
+    """A coloured model on a textured background, segmented from the silhouette at a pose 8 deg
+    and ~20 mm off: the mask follows the object, not the seed."""
     model = lmo_models[5]
     truth = _truth(camera, Viewpoint(200, 20, 5, 800))
     rng = np.random.default_rng(0)
@@ -128,14 +130,22 @@ def test_refine_segments_without_a_mask(renderer, camera, lmo_models):
     res = renderer.render(camera, [(model, truth)], rgb=True)
     image = np.where((res.mask > 0)[..., None], res.rgb, bg)
     start = _turned(truth, 8.0)
-    seg = segment_object(image, camera, model, start, renderer)
+    seg = segment_object(image, camera, model, start, renderer, method=method)
     true_mask = res.mask > 0
-    iou = np.logical_and(seg, true_mask).sum() / np.logical_or(seg, true_mask).sum()
-    assert iou > 0.85
+
+    def iou(a):
+        return np.logical_and(a, true_mask).sum() / np.logical_or(a, true_mask).sum()
+
+    assert iou(seg) > 0.85
+    assert iou(seg) > iou(_mask(renderer, camera, model, start)) + 0.1
     ys, xs = np.nonzero(true_mask)
     box = (xs.min(), ys.min(), xs.max() - xs.min(), ys.max() - ys.min())
-    est = refine(image, camera, model, start, box=box, features="none")
+    est = refine(image, camera, model, start, box=box, features="none", segment_method=method)
     assert est.ok and M.rotation_error_deg(est.pose.R, truth.R) < 4.0
+    from finepose import FineposeError
+
+    with pytest.raises(FineposeError, match="segment"):
+        segment_object(image, camera, model, start, renderer, method="watershed")
 
 
 def test_refine_flags_bad_input(renderer, camera, lmo_models):
@@ -156,6 +166,8 @@ def test_refine_flags_bad_input(renderer, camera, lmo_models):
 
     with pytest.raises(FineposeError, match="features"):
         refine(image, camera, model, truth, features="sift")
+    with pytest.raises(FineposeError, match="segment_method"):
+        refine(image, camera, model, truth, segment_method="watershed")
     with pytest.raises(FineposeError, match="does not match"):
         refine(np.zeros((10, 10, 3), np.uint8), camera, model, truth)
 

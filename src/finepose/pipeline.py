@@ -96,7 +96,7 @@ def find_objects(
 
 
 def _find_objects(image, camera, library, models, opt: PipelineOptions, proposals, renderer) -> list[Estimate]:
-    from finepose.fine.evidence import WIDE_SEED_ITERATIONS, WIDE_SEED_MARGINS
+    from finepose.fine.evidence import WIDE_SEED_ITERATIONS, WIDE_SEED_MARGINS, WIDE_SEED_METHOD
     from finepose.fine.refine import refine, shading_agreement, silhouette_iou
     from finepose.propose.classical import propose_regions
 
@@ -127,7 +127,7 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
         est = refine(image, camera, models[o], screened[0].pose, features=opt.features, renderer=renderer,
                      mask=p.mask if p.source in opt.proposal_masks else None,
                      init_uncertainty=(30.0, 0.3, 0.3), max_iterations=opt.max_iterations,
-                     segment_max_side_px=opt.segment_max_side_px, segment_margins=WIDE_SEED_MARGINS,
+                     segment_max_side_px=opt.segment_max_side_px, segment_method=WIDE_SEED_METHOD, segment_margins=WIDE_SEED_MARGINS,
                      segment_iterations=WIDE_SEED_ITERATIONS,
                      other_starts=[h.pose for h in screened[1:]],
                      screen_iterations=opt.screen_iterations)

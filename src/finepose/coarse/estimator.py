@@ -114,7 +114,7 @@ class PipelineEstimator(NearestExemplarEstimator):
 
     def estimate_target(self, image, camera, target: TargetInput) -> Estimate:
         from finepose.coarse.identify import coarse_hypotheses, segment_in_box
-        from finepose.fine.evidence import WIDE_SEED_ITERATIONS, WIDE_SEED_MARGINS
+        from finepose.fine.evidence import WIDE_SEED_ITERATIONS, WIDE_SEED_MARGINS, WIDE_SEED_METHOD
         from finepose.fine.refine import refine
 
         t0 = time.perf_counter()
@@ -130,7 +130,8 @@ class PipelineEstimator(NearestExemplarEstimator):
         # Coarse poses are further off than the refine tier's starts: the segmentation's wider margins.
         best = refine(image, camera, target.model, hyps[0].pose, mask=target.mask, box=target.box, features=self.features,
                       init_uncertainty=(30.0, 0.3, 0.3), other_starts=[h.pose for h in hyps[1:]],
-                      segment_margins=WIDE_SEED_MARGINS, segment_iterations=WIDE_SEED_ITERATIONS)
+                      segment_method=WIDE_SEED_METHOD, segment_margins=WIDE_SEED_MARGINS,
+                      segment_iterations=WIDE_SEED_ITERATIONS)
         if not best.ok:
             best.time_s = time.perf_counter() - t0
             return best

@@ -180,13 +180,21 @@ def full_sphere(views: str) -> bool:
     return views.endswith("-full")
 
 
-def fit_gmm(samples: np.ndarray, k: int, seed: int, reg_covar: float = 1.0, samples_per_component: int = 20) -> dict[str, np.ndarray]:
+def fit_gmm(samples: np.ndarray, k: int, seed: int, reg_covar: float = 1.0, samples_per_component: int = 20,
+            max_iter: int = 100, tol: float = 1e-3) -> dict[str, np.ndarray]:
     """A full-covariance GMM of ``samples`` (N, D) as a dict (``weights``, ``means``,
-    ``covariances``), with at most one component per ``samples_per_component`` samples."""
+    ``covariances``), with at most one component per ``samples_per_component`` samples; EM stops
+    after ``max_iter`` rounds or when the mean log-likelihood gains less than ``tol``."""
+    import warnings
+
+    from sklearn.exceptions import ConvergenceWarning
     from sklearn.mixture import GaussianMixture
 
     k = int(min(k, max(1, len(samples) // samples_per_component)))
-    g = GaussianMixture(n_components=k, covariance_type="full", reg_covar=reg_covar, random_state=seed, max_iter=100).fit(samples)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)  # a capped EM is asked for, not a fault
+        g = GaussianMixture(n_components=k, covariance_type="full", reg_covar=reg_covar, random_state=seed,
+                            max_iter=max_iter, tol=tol).fit(samples)
     return {"weights": g.weights_, "means": g.means_, "covariances": g.covariances_}
 
 

@@ -12,7 +12,9 @@ from finepose.errors import FineposeError
 from finepose.estimate import Estimate
 from finepose.evaluate.metrics import contour_re_rmse
 from finepose.fine.ensemble import FEATURES, ensemble_matches, prosac_inliers, source_matches
-from finepose.fine.evidence import EdgeMap, Evidence, PhotoImage, box_aligned_pose, gather_evidence, segment_object
+from finepose.fine.evidence import (
+    SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, gather_evidence, segment_object,
+)
 from finepose.fine.features import Matches
 from finepose.fine.lm_icp import ImageEvidence, IcpResult, lm_icp
 from finepose.geometry.camera import Camera
@@ -141,6 +143,8 @@ def refine(
     photometric: bool = True,
     box_term: bool = True,
     segment_max_side_px: int = 220,
+    segment_method: str = "crf",
+    segment_prior_width: float = 0.08,
     segment_margins: tuple[float, float] = (0.08, 0.09),
     segment_iterations: int = 2,
     other_starts: Sequence[Pose] = (),
@@ -172,11 +176,13 @@ def refine(
         photometric: for models with colours, also compare the image inside the silhouette with
             the model's colours under a Lambertian light fitted each round, in LM-ICP: it settles
             rotations that leave the outline unchanged.
-        segment_max_side_px, segment_margins, segment_iterations: without a mask, the object is
-            segmented at most this size, seeded with the silhouette within these margins, by so
-            many GrabCut iterations (see :func:`~finepose.fine.evidence.segment_object`; wider
-            margins for starts further off; on LM-O from 15 deg starts, 2 iterations gave AR_MSPD
-            0.850 against 0.846 with 4, and 15% less time).
+        segment_max_side_px, segment_method, segment_prior_width, segment_margins, segment_iterations:
+            without a mask, the object is segmented at most this size, by this method (``crf``: a
+            dense CRF over colour likelihoods and the silhouette as a soft prior of this width;
+            ``grabcut``: GrabCut seeded with the silhouette within these margins, so many
+            iterations), seeded at the initial pose (see
+            :func:`~finepose.fine.evidence.segment_object`; on LM-O from 15 deg starts, ``crf``
+            gave AR_MSPD 0.861 against 0.849 with ``grabcut``).
         box_term: with ``box`` and no given mask, pull the projected silhouette's extremes to its
             four sides in LM-ICP (robustly, so that a side hidden by an occluder pulls little). A
             given mask's contour holds the box exactly already (measured: adding the term there
@@ -197,6 +203,8 @@ def refine(
     t0 = time.perf_counter()
     if features not in FEATURES + ("none",):
         raise FineposeError(f"features must be one of {', '.join(FEATURES + ('none',))}, got {features!r}")
+    if segment_method not in SEGMENT_METHODS:
+        raise FineposeError(f"segment_method must be one of {', '.join(SEGMENT_METHODS)}, got {segment_method!r}")
     camera.check_image(image, "image")
     renderer = renderer or default_renderer()
 
@@ -210,14 +218,15 @@ def refine(
         if bw <= 0 or bh <= 0 or bx >= camera.width or by >= camera.height or bx + bw <= 0 or by + bh <= 0:
             return failed(f"the box {list(box)} is empty or outside the {camera.width}x{camera.height} image")
         box = (max(bx, 0.0), max(by, 0.0), min(bw, camera.width - max(bx, 0.0)), min(bh, camera.height - max(by, 0.0)))
+    segmentation = dict(method=segment_method, max_side_px=segment_max_side_px, prior_width=segment_prior_width,
+                        margins=segment_margins, iterations=segment_iterations)
     try:
         if mask is not None:
             camera.check_image(mask, "mask")
             obs = np.asarray(mask, bool)
         else:
             seed_pose = box_aligned_pose(camera, model, init_pose, box) if box is not None else init_pose
-            obs = segment_object(image, camera, model, seed_pose, renderer, box, max_side_px=segment_max_side_px,
-                                 margins=segment_margins, iterations=segment_iterations)
+            obs = segment_object(image, camera, model, seed_pose, renderer, box, **segmentation)
         ev = gather_evidence(obs, box, n_points)
     except FineposeError as exc:
         return failed(str(exc))
@@ -241,8 +250,7 @@ def refine(
     for rnd in range(rounds):
         if rnd > 0:
             try:  # re-segment with the refined silhouette as the prior
-                ev = gather_evidence(segment_object(image, camera, model, best_pose, renderer, box, max_side_px=segment_max_side_px,
-                                                    margins=segment_margins, iterations=segment_iterations), box, n_points)
+                ev = gather_evidence(segment_object(image, camera, model, best_pose, renderer, box, **segmentation), box, n_points)
             except FineposeError:
                 break
             starts = [best_pose]
