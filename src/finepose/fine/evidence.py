@@ -182,16 +182,17 @@ def _grabcut_foreground(seed: _Seed, margins: tuple[float, float], iterations: i
     return np.isin(lab[: small.shape[0]], (cv2.GC_FGD, cv2.GC_PR_FGD)).astype(np.uint8), seeds_fg
 
 
-def _prior_crf_foreground(seed: _Seed, prior_width: float, colour_components: int = 5, max_samples: int = 1500) -> tuple[np.ndarray, np.ndarray]:
+def _prior_crf_foreground(seed: _Seed, prior_width: float, rounds: int = 2, colour_components: int = 5,
+                          max_samples: int = 1500) -> tuple[np.ndarray, np.ndarray]:
     """Foreground (h, w) uint8 in the scaled region of interest by a dense CRF whose unaries are the
     seed silhouette as a soft spatial prior times colour likelihoods, and the seeds it trusts.
 
     The prior is a logistic function of the signed distance to the silhouette's outline with width
     ``prior_width`` x the object's size (zero outside the box); the colour models are Lab GMMs of
     the pixels more than two widths inside the outline (object) and more than two widths outside
-    it or outside the box (background). Unlike GrabCut's hard seed classes, the prior is weighed
-    against the colours everywhere, and the bilateral kernel of the dense CRF snaps the outline to
-    colour edges."""
+    it or outside the box (background), fitted again from the cut for each of ``rounds``. Unlike
+    GrabCut's hard seed classes, the prior is weighed against the colours everywhere, and the
+    bilateral kernel of the dense CRF snaps the outline to colour edges."""
     import cv2
 
     from finepose.cnn.crf import CrfParams, dense_crf
@@ -207,7 +208,6 @@ def _prior_crf_foreground(seed: _Seed, prior_width: float, colour_components: in
     bg_sel = (sd < -2 * tau) | ~inside
     if fg_sel.sum() < 30:  # a thin silhouette: its own pixels
         fg_sel = (sil_s > 0) & inside
-    post = prior
     lab = lab_colors(seed.small)
     rng = np.random.default_rng(0)
 
@@ -215,15 +215,26 @@ def _prior_crf_foreground(seed: _Seed, prior_width: float, colour_components: in
         X = lab[sel.reshape(-1)]
         return X[np.sort(rng.choice(len(X), max_samples, replace=False))] if len(X) > max_samples else X
 
-    fg_x, bg_x = samples(fg_sel), samples(bg_sel)
-    if len(fg_x) >= 30 and len(bg_x) >= 30:
-        fg_g = fit_gmm(fg_x, colour_components, 0, reg_covar=4.0, max_iter=20, tol=1e-2)
-        bg_g = fit_gmm(bg_x, colour_components, 0, reg_covar=4.0, max_iter=20, tol=1e-2)
-        llr = np.clip(gmm_log_likelihood(fg_g, lab) - gmm_log_likelihood(bg_g, lab), -8.0, 8.0).reshape(sil_s.shape)
-        post = 1.0 / (1.0 + np.exp(-(llr + np.log(prior / (1.0 - prior)))))
-    q = dense_crf(seed.small, np.stack([1.0 - post, post]).astype(np.float32),
-                  CrfParams(smooth_weight=3.0, smooth_sxy=3.0, appearance_weight=5.0, appearance_sxy=20.0,
-                            appearance_srgb=10.0, iterations=5))
+    for r in range(rounds):
+        post = prior
+        fg_x, bg_x = samples(fg_sel), samples(bg_sel)
+        if len(fg_x) >= 30 and len(bg_x) >= 30:
+            fg_g = fit_gmm(fg_x, colour_components, 0, reg_covar=4.0, max_iter=20, tol=1e-2)
+            bg_g = fit_gmm(bg_x, colour_components, 0, reg_covar=4.0, max_iter=20, tol=1e-2)
+            llr = np.clip(gmm_log_likelihood(fg_g, lab) - gmm_log_likelihood(bg_g, lab), -8.0, 8.0).reshape(sil_s.shape)
+            post = 1.0 / (1.0 + np.exp(-(llr + np.log(prior / (1.0 - prior)))))
+        q = dense_crf(seed.small, np.stack([1.0 - post, post]).astype(np.float32),
+                      CrfParams(smooth_weight=3.0, smooth_sxy=3.0, appearance_weight=5.0, appearance_sxy=20.0,
+                                appearance_srgb=10.0, iterations=5))
+        if r + 1 < rounds:
+            # Colour models again from this cut (2 px in from its outline on either side): the
+            # seed's core may hold background where the seed pose is off.
+            cut = (q[1] > q[0]).astype(np.uint8)
+            e = np.ones((5, 5), np.uint8)
+            nf = (cv2.erode(cut, e) > 0) & inside
+            nb = (cv2.erode(1 - cut, e) > 0) | ~inside
+            if nf.sum() >= 30 and nb.sum() >= 30:
+                fg_sel, bg_sel = nf, nb
     return (q[1] > q[0]).astype(np.uint8), fg_sel
 
 
@@ -241,9 +252,10 @@ def segment_object(
 
     - ``crf`` (default): a dense CRF over colour likelihoods and the silhouette as a soft spatial
       prior of width ``prior_width`` x the object's size (see :func:`_prior_crf_foreground`).
-      Measured on LM-O from the refine tier's 15 deg starts: mean IoU with the visible masks 0.730
-      -> 0.755 against GrabCut, refined AR_MSPD 0.849 -> 0.861 (prior widths 0.06-0.10 give
-      0.853-0.861, 0.03 and 0.15 about 0.84).
+      Measured on real LM-O from the refine tier's 15 deg starts: mean IoU with the visible masks
+      0.730 -> 0.751 against GrabCut, refined AR_MSPD 0.849 -> 0.864 (prior widths 0.06-0.10 gave
+      0.853-0.861 with one colour round, 0.03 and 0.15 about 0.84). On synthetic scenes of
+      colourless meshes (YCB) GrabCut does better (ADD-S 0.889 against 0.855).
     - ``grabcut``: GrabCut seeded with the silhouette: ``margins = (inner, outer)`` as fractions of
       its size, eroded by ``inner`` probably object (by twice that, surely), dilated by ``outer`` the
       rest of what may be; ``iterations`` GrabCut rounds. Wider margins suit poses that are

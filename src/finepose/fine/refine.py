@@ -182,7 +182,8 @@ def refine(
             ``grabcut``: GrabCut seeded with the silhouette within these margins, so many
             iterations), seeded at the initial pose (see
             :func:`~finepose.fine.evidence.segment_object`; on LM-O from 15 deg starts, ``crf``
-            gave AR_MSPD 0.861 against 0.849 with ``grabcut``).
+            gave AR_MSPD 0.864 against 0.849 with ``grabcut``; on synthetic
+            scenes of colourless meshes ``grabcut`` does better).
         box_term: with ``box`` and no given mask, pull the projected silhouette's extremes to its
             four sides in LM-ICP (robustly, so that a side hidden by an occluder pulls little). A
             given mask's contour holds the box exactly already (measured: adding the term there
