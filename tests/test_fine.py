@@ -192,6 +192,10 @@ def test_refine_command(tmp_path, lmo_root, lmo_dataset):
                           "--model", str(lmo_root / "models" / "obj_000005.ply"), "--pose", str(tmp_path / "init.json"),
                           "--box", "1,2,3", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
     assert bad.returncode == 2 and "--box" in bad.stderr and not (tmp_path / "bad").exists()
+    bad = subprocess.run([sys.executable, "-m", "finepose.cli", "refine", str(im.rgb_path()), "--camera", str(lmo_root / "camera.json"),
+                          "--model", str(lmo_root / "models" / "obj_000005.ply"), "--pose", str(tmp_path / "init.json"),
+                          "--segmentation", "watershed", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--segmentation" in bad.stderr and not (tmp_path / "bad").exists()
 
 
 def test_fine_estimator_options(lmo_models):

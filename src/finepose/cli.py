@@ -275,6 +275,7 @@ def refine_cmd(
     scale: float = typer.Option(1.0, "--scale", help="Multiply mesh coordinates by this to get mm."),
     image_id: Optional[int] = typer.Option(None, "--image-id", help="Entry of a whole scene_camera.json."),
     joints: Optional[str] = typer.Option(None, "--joints", help="Articulated (URDF) model: initial joint values NAME=VALUE,... (rad / mm)."),
+    segmentation: str = typer.Option("crf", "--segmentation", help="Without --mask, how a rigid object is cut out: crf (colour + silhouette prior) or grabcut."),
 ) -> None:
     """Refine an initial pose of one object in an image (contour features, PROSAC, LM-ICP); for a
     URDF model, the joint values too."""
@@ -286,6 +287,10 @@ def refine_cmd(
     from finepose.render.overlay import draw_overlay
     from finepose.render.renderer import default_renderer
 
+    from finepose.fine.evidence import SEGMENT_METHODS
+
+    if segmentation not in SEGMENT_METHODS:
+        raise FineposeError(f"--segmentation must be one of {', '.join(SEGMENT_METHODS)}, got {segmentation!r}")
     img = read_image(image)
     cam = read_camera(camera, image_id=image_id, default_size=(img.shape[1], img.shape[0]))
     cam.check_image(img, str(image))
@@ -293,7 +298,8 @@ def refine_cmd(
     m = load_model(model, scale=scale, obj_id=obj_id)
     obs = read_mask(mask, cam) if mask is not None else None
     q0 = _parse_joints(joints)
-    est = refine(img, cam, m, init, mask=obs, box=_parse_box(box), features=features, init_joints=q0)
+    est = refine(img, cam, m, init, mask=obs, box=_parse_box(box), features=features, init_joints=q0,
+                 segment_method=segmentation)
     if not est.ok:
         raise FineposeError(f"{image}: no pose: {est.failed}")
     result = {

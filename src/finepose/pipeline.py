@@ -96,7 +96,6 @@ def find_objects(
 
 
 def _find_objects(image, camera, library, models, opt: PipelineOptions, proposals, renderer) -> list[Estimate]:
-    from finepose.fine.evidence import WIDE_SEED_ITERATIONS, WIDE_SEED_MARGINS, WIDE_SEED_METHOD
     from finepose.fine.refine import refine, shading_agreement, silhouette_iou
     from finepose.propose.classical import propose_regions
 
@@ -122,13 +121,12 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
         # (measured on synthetic scenes: with the proposal box widened by 15%, 29% of good coarse
         # poses ended within 6 deg; without a box, all of them). Every hypothesis is a start of one
         # refinement (aligned briefly, the best fit finished): measured, 43% of targets within 6 deg
-        # against 29% refining the best-screened hypothesis alone. Coarse poses are further off
-        # than the refine tier's starts: the segmentation's wider margins.
+        # against 29% refining the best-screened hypothesis alone. The segmentation is refine's
+        # own CRF (real LM-O full tier: AR_MSPD 0.105 against 0.081 with GrabCut's wide margins).
         est = refine(image, camera, models[o], screened[0].pose, features=opt.features, renderer=renderer,
                      mask=p.mask if p.source in opt.proposal_masks else None,
                      init_uncertainty=(30.0, 0.3, 0.3), max_iterations=opt.max_iterations,
-                     segment_max_side_px=opt.segment_max_side_px, segment_method=WIDE_SEED_METHOD, segment_margins=WIDE_SEED_MARGINS,
-                     segment_iterations=WIDE_SEED_ITERATIONS,
+                     segment_max_side_px=opt.segment_max_side_px,
                      other_starts=[h.pose for h in screened[1:]],
                      screen_iterations=opt.screen_iterations)
         if not est.ok:

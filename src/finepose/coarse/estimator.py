@@ -114,7 +114,6 @@ class PipelineEstimator(NearestExemplarEstimator):
 
     def estimate_target(self, image, camera, target: TargetInput) -> Estimate:
         from finepose.coarse.identify import coarse_hypotheses, segment_in_box
-        from finepose.fine.evidence import WIDE_SEED_ITERATIONS, WIDE_SEED_MARGINS, WIDE_SEED_METHOD
         from finepose.fine.refine import refine
 
         t0 = time.perf_counter()
@@ -127,11 +126,11 @@ class PipelineEstimator(NearestExemplarEstimator):
             return Estimate(target.obj_id, None, failed="no exemplar of this object in the library")
         # Every hypothesis starts one refinement (each aligned briefly, the best fit finished); the
         # box is the object's exact visible box here, so the refinement's box term holds it.
-        # Coarse poses are further off than the refine tier's starts: the segmentation's wider margins.
+        # The segmentation is refine's own (the CRF with the silhouette as a soft prior): measured
+        # on real LM-O, AR_MSPD 0.523 against 0.477 with GrabCut and its wide seed margins (prior
+        # widths 0.08 / 0.12 / 0.16 of the object's size: 0.523 / 0.516 / 0.529).
         best = refine(image, camera, target.model, hyps[0].pose, mask=target.mask, box=target.box, features=self.features,
-                      init_uncertainty=(30.0, 0.3, 0.3), other_starts=[h.pose for h in hyps[1:]],
-                      segment_method=WIDE_SEED_METHOD, segment_margins=WIDE_SEED_MARGINS,
-                      segment_iterations=WIDE_SEED_ITERATIONS)
+                      init_uncertainty=(30.0, 0.3, 0.3), other_starts=[h.pose for h in hyps[1:]])
         if not best.ok:
             best.time_s = time.perf_counter() - t0
             return best
