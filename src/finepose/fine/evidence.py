@@ -20,9 +20,9 @@ from finepose.render.contour import Contour, mask_contour
 from finepose.render.renderer import Renderer
 
 MIN_MASK_PX = 30
-# Segmentation for starts further off than the refine tier's 15 deg (coarse poses, articulated
-# objects whose links move with their joints too): GrabCut with wide seed margins, the settings
-# those figures were measured with.
+# Segmentation for articulated objects, whose seed silhouette is off in shape too (the links move
+# with their joints): GrabCut with wide seed margins (measured on the synthetic articulated scenes,
+# 30 images, without mask: success 0.26 against 0.12 with the CRF).
 WIDE_SEED_METHOD = "grabcut"
 WIDE_SEED_MARGINS = (0.12, 0.18)
 WIDE_SEED_ITERATIONS = 4
