@@ -102,11 +102,11 @@ class _Seed:
     colours: np.ndarray | None  # (N, 3) uint8 RGB of the model's render, where it has colours
 
 
-def _seed(image, camera, model, pose, renderer, box, max_side_px: int) -> _Seed:
+def _seed(image, camera, model, pose, renderer, box, max_side_px: int, colours: bool) -> _Seed:
     import cv2
 
     H, W = image.shape[:2]
-    res, (x0, y0) = renderer.render_window(camera, model, pose, margin_px=2, rgb=model.has_color)
+    res, (x0, y0) = renderer.render_window(camera, model, pose, margin_px=2, rgb=colours and model.has_color)
     sil = np.zeros((H, W), bool)
     ix0, iy0 = max(x0, 0), max(y0, 0)
     ix1, iy1 = min(x0 + res.mask.shape[1], W), min(y0 + res.mask.shape[0], H)
@@ -267,7 +267,7 @@ def segment_object(
     if method not in SEGMENT_METHODS:
         raise FineposeError(f"segmentation method must be one of {', '.join(SEGMENT_METHODS)}, got {method!r}")
     H, W = image.shape[:2]
-    seed = _seed(image, camera, model, pose, renderer, box, max_side_px)
+    seed = _seed(image, camera, model, pose, renderer, box, max_side_px, colours=method == "grabcut")
     if method == "grabcut":
         fg, seeds_fg = _grabcut_foreground(seed, margins, iterations)
     else:
