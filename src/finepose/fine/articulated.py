@@ -29,6 +29,11 @@ from finepose.models.articulated import ArticulatedModel
 from finepose.render.contour import _oriented, _outer_boundary, resample_closed, tangent_angles
 from finepose.render.renderer import RenderResult, Renderer, default_renderer
 
+# The segmentation without a mask: GrabCut with wide seed margins, because the seed silhouette is
+# off in shape too (the links move with their joints). Measured on the synthetic articulated
+# scenes, 30 images: success 0.26, against 0.12 with the CRF segmentation of rigid objects.
+SEGMENTATION = dict(method="grabcut", margins=(0.12, 0.18), iterations=4)
+
 
 def render_articulated(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping[str, float],
                        **kwargs) -> tuple[RenderResult, list[str]]:
@@ -231,7 +236,7 @@ def refine_articulated(
     model outside the observed outline fade beyond the Huber band as in
     :func:`~finepose.fine.lm_icp.lm_icp` (0: both sides alike).
     """
-    from finepose.fine.evidence import WIDE_SEED_ITERATIONS, WIDE_SEED_MARGINS, WIDE_SEED_METHOD, gather_evidence, segment_object
+    from finepose.fine.evidence import gather_evidence, segment_object
 
     t0 = time.perf_counter()
     camera.check_image(image, "image")
@@ -250,8 +255,7 @@ def refine_articulated(
             obs = np.asarray(mask, bool)
         else:
             posed = model.posed(q0)
-            obs = segment_object(image, camera, posed, init_pose, renderer, bx, method=WIDE_SEED_METHOD,
-                                 margins=WIDE_SEED_MARGINS, iterations=WIDE_SEED_ITERATIONS)
+            obs = segment_object(image, camera, posed, init_pose, renderer, bx, **SEGMENTATION)
             renderer.forget(posed)
         ev = gather_evidence(obs, bx, n_points)
     except FineposeError as exc:
@@ -273,8 +277,7 @@ def refine_articulated(
         # Cut the object out again with the refined silhouette as the seed, and align once more.
         try:
             posed = model.posed(best.extra["joints"])
-            obs = segment_object(image, camera, posed, best.pose, renderer, bx, method=WIDE_SEED_METHOD,
-                                 margins=WIDE_SEED_MARGINS, iterations=WIDE_SEED_ITERATIONS)
+            obs = segment_object(image, camera, posed, best.pose, renderer, bx, **SEGMENTATION)
             renderer.forget(posed)
             ev2 = gather_evidence(obs, bx, n_points)
             again = _align(image, camera, model, best.pose, best.extra["joints"], ev2, renderer, n_points, rounds,

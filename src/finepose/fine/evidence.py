@@ -20,12 +20,6 @@ from finepose.render.contour import Contour, mask_contour
 from finepose.render.renderer import Renderer
 
 MIN_MASK_PX = 30
-# Segmentation for articulated objects, whose seed silhouette is off in shape too (the links move
-# with their joints): GrabCut with wide seed margins (measured on the synthetic articulated scenes,
-# 30 images, without mask: success 0.26 against 0.12 with the CRF).
-WIDE_SEED_METHOD = "grabcut"
-WIDE_SEED_MARGINS = (0.12, 0.18)
-WIDE_SEED_ITERATIONS = 4
 
 
 @dataclass
@@ -208,6 +202,7 @@ def _prior_crf_foreground(seed: _Seed, prior_width: float, rounds: int = 2, colo
     bg_sel = (sd < -2 * tau) | ~inside
     if fg_sel.sum() < 30:  # a thin silhouette: its own pixels
         fg_sel = (sil_s > 0) & inside
+    prior_logit = np.log(prior / (1.0 - prior))
     lab = lab_colors(seed.small)
     rng = np.random.default_rng(0)
 
@@ -222,20 +217,20 @@ def _prior_crf_foreground(seed: _Seed, prior_width: float, rounds: int = 2, colo
             fg_g = fit_gmm(fg_x, colour_components, 0, reg_covar=4.0, max_iter=20, tol=1e-2)
             bg_g = fit_gmm(bg_x, colour_components, 0, reg_covar=4.0, max_iter=20, tol=1e-2)
             llr = np.clip(gmm_log_likelihood(fg_g, lab) - gmm_log_likelihood(bg_g, lab), -8.0, 8.0).reshape(sil_s.shape)
-            post = 1.0 / (1.0 + np.exp(-(llr + np.log(prior / (1.0 - prior)))))
+            post = 1.0 / (1.0 + np.exp(-(llr + prior_logit)))
         q = dense_crf(seed.small, np.stack([1.0 - post, post]).astype(np.float32),
                       CrfParams(smooth_weight=3.0, smooth_sxy=3.0, appearance_weight=5.0, appearance_sxy=20.0,
                                 appearance_srgb=10.0, iterations=5))
+        cut = (q[1] > q[0]).astype(np.uint8)
         if r + 1 < rounds:
             # Colour models again from this cut (2 px in from its outline on either side): the
             # seed's core may hold background where the seed pose is off.
-            cut = (q[1] > q[0]).astype(np.uint8)
             e = np.ones((5, 5), np.uint8)
             nf = (cv2.erode(cut, e) > 0) & inside
             nb = (cv2.erode(1 - cut, e) > 0) | ~inside
             if nf.sum() >= 30 and nb.sum() >= 30:
                 fg_sel, bg_sel = nf, nb
-    return (q[1] > q[0]).astype(np.uint8), fg_sel
+    return cut, fg_sel
 
 
 SEGMENT_METHODS = ("crf", "grabcut")
