@@ -42,14 +42,15 @@ def main() -> None:
     ap.add_argument("--oracle-mask", action="store_true")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--features", default=",".join(FEATURES))
-    ap.add_argument("--hypotheses", choices=["true", "false"], default="false")
+    ap.add_argument("--hypotheses", choices=["auto", "true", "false"], default="auto",
+                    help="refine's hypotheses option (auto: its default, on when a mask is given)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     feats = args.features.split(",")
     runs = {}
     for f in feats:
         cfg = EvalConfig(dataset=args.dataset, estimator="fine", limit=args.limit, oracle_mask=args.oracle_mask,
-                         options={"features": f, "hypotheses": args.hypotheses == "true"})
+                         options={"features": f, **({} if args.hypotheses == "auto" else {"hypotheses": args.hypotheses})})
         out = run_eval(cfg, workers=args.workers)
         runs[f] = out
         m = out.summary["metrics"]
@@ -80,7 +81,7 @@ def main() -> None:
                    f"{m['within_5deg_mspd5px']:.3f} | {m['rot_err_deg_median'] if m['rot_err_deg_median'] is None else round(m['rot_err_deg_median'], 2)} | "
                    f"{t['per_object_s_median']:.3f} / {t['per_object_s_p90']:.3f} |")
     head = [f"Dataset `{args.dataset}`, refine tier, init 15 deg / 0.1 / 0.05, seed 0, "
-            f"{'oracle mask' if args.oracle_mask else 'no oracle mask (GrabCut evidence)'}, "
+            f"{'oracle mask' if args.oracle_mask else 'no oracle mask (segmented evidence)'}, "
             f"{runs[feats[0]].summary['n_targets_counted']} targets. RE and RMSE in normalised contour coordinates "
             "(observed contour box = unit square), mean over targets; time = median seconds per object.", ""]
     (args.out / "table_3_1.md").write_text("\n".join(head + lines + acc) + "\n")

@@ -196,6 +196,10 @@ def test_refine_command(tmp_path, lmo_root, lmo_dataset):
                           "--model", str(lmo_root / "models" / "obj_000005.ply"), "--pose", str(tmp_path / "init.json"),
                           "--segmentation", "watershed", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
     assert bad.returncode == 2 and "--segmentation" in bad.stderr and not (tmp_path / "bad").exists()
+    bad = subprocess.run([sys.executable, "-m", "finepose.cli", "refine", str(im.rgb_path()), "--camera", str(lmo_root / "camera.json"),
+                          "--model", str(lmo_root / "models" / "obj_000005.ply"), "--pose", str(tmp_path / "init.json"),
+                          "--occluders", str(tmp_path / "none.png"), "--out", str(tmp_path / "bad")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "none.png" in bad.stderr and not (tmp_path / "bad").exists()
 
 
 def test_fine_estimator_options(lmo_models):
@@ -295,3 +299,32 @@ def test_box_aligned_pose_moves_the_projection_onto_the_box(camera, lmo_models):
     held = projected_box(box_aligned_pose(camera, model, start, half), camera.K, model.vertices)
     assert held[0] <= half[0] + 1.5 and held[0] + held[2] >= half[0] + half[2] - 1.5
     assert abs(held[1] - box[1]) < 1.5  # the full height is visible: centred vertically
+
+
+def test_refine_lets_the_model_pass_under_known_occluders(renderer, camera, lmo_models):
+    """The driller in front hides a fifth of the duck. Told where the driller is (its visible mask,
+    as an instance segmentation gives it), refine treats the duck's outline along it as possibly
+    hidden and lets the model extend under it; without that, the cut is taken for outline and the
+    fit slides off."""
+    from finepose.fine.evidence import hidden_region, pixel_values
+
+    duck, driller = lmo_models[9], lmo_models[8]
+    truth = _truth(camera)
+    front = Pose(truth.R, truth.t + np.array([-50.0, -20.0, -150.0]))
+    scene = renderer.render(camera, [(duck, truth), (driller, front)], rgb=True)
+    visible, occluder = scene.mask == 1, scene.mask == 2
+    whole = _mask(renderer, camera, duck, truth)
+    assert 0.7 < visible.sum() / whole.sum() < 0.9
+    ev = gather_evidence(visible, None, 120, occluders=occluder)
+    along = hidden_region(occluder, visible)
+    flagged = ev.dense.occluded
+    assert flagged.any() and flagged.mean() < 0.5
+    np.testing.assert_array_equal(flagged, pixel_values(along, ev.dense.points))
+    start = _turned(truth, 8.0)
+    pts = duck.eval_points()
+    told = refine(scene.rgb, camera, duck, start, mask=visible, occluders=occluder, renderer=renderer)
+    untold = refine(scene.rgb, camera, duck, start, mask=visible, renderer=renderer)
+    assert M.mspd(told.pose, truth, pts, camera.K) < 2.0
+    assert M.mspd(untold.pose, truth, pts, camera.K) > 5.0
+    bad = refine(scene.rgb, camera, duck, start, mask=visible, occluders=occluder[:100], renderer=renderer)
+    assert not bad.ok and "occluders" in bad.failed

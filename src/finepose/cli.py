@@ -276,6 +276,7 @@ def refine_cmd(
     image_id: Optional[int] = typer.Option(None, "--image-id", help="Entry of a whole scene_camera.json."),
     joints: Optional[str] = typer.Option(None, "--joints", help="Articulated (URDF) model: initial joint values NAME=VALUE,... (rad / mm)."),
     segmentation: str = typer.Option("crf", "--segmentation", help="Without --mask, how a rigid object is cut out: crf (colour + silhouette prior) or grabcut."),
+    occluders: Optional[Path] = typer.Option(None, "--occluders", help="Mask (PNG) of other things seen in the image (e.g. other objects' masks): the object may lie hidden under them."),
 ) -> None:
     """Refine an initial pose of one object in an image (contour features, PROSAC, LM-ICP); for a
     URDF model, the joint values too."""
@@ -297,9 +298,10 @@ def refine_cmd(
     init = read_pose(pose)
     m = load_model(model, scale=scale, obj_id=obj_id)
     obs = read_mask(mask, cam) if mask is not None else None
+    occ = read_mask(occluders, cam) if occluders is not None else None
     q0 = _parse_joints(joints)
     est = refine(img, cam, m, init, mask=obs, box=_parse_box(box), features=features, init_joints=q0,
-                 segment_method=segmentation)
+                 segment_method=segmentation, occluders=occ)
     if not est.ok:
         raise FineposeError(f"{image}: no pose: {est.failed}")
     result = {
@@ -318,7 +320,7 @@ def refine_cmd(
         tmp.mkdir(parents=True)
         (tmp / "pose.json").write_text(_json.dumps(result, indent=2) + "\n")
         write_image(tmp / "overlay.png", overlay)
-    out_console.print(f"score {est.score:.3f} (silhouette IoU), RE {est.re:.4f}, {est.iterations} iterations, {est.time_s:.2f} s")
+    out_console.print(f"score {est.score:.3f} (silhouette IoU and edge support), RE {est.re:.4f}, {est.iterations} iterations, {est.time_s:.2f} s")
     out_console.print(f"wrote {out / 'pose.json'} and {out / 'overlay.png'}")
 
 

@@ -278,6 +278,13 @@ def run_image(job: ImageJob, cfg: EvalConfig) -> dict[str, Any]:
                 e.time_s = e.time_s or t_img / max(len(found), 1)
             ests, tp = _match_full(st, im, targets, found)
         else:
+            visible: dict[int, np.ndarray] = {}
+            if cfg.oracle_mask:
+                for g in im.gt:
+                    m = im.read_mask(g.gt_id, visible=True)
+                    if m is None:
+                        raise FineposeError(f"{im.scene_dir}: --oracle-mask needs mask_visib/ (run: finepose bop gt-masks)")
+                    visible[g.gt_id] = m
             for g in targets:
                 model = st.models[g.obj_id]
                 box = g.bbox_visib
@@ -287,14 +294,18 @@ def run_image(job: ImageJob, cfg: EvalConfig) -> dict[str, Any]:
                     init = perturb_pose(g.pose, model.diameter_mm, rng, cfg.init_rot_deg, cfg.init_trans_frac, cfg.init_depth_frac)
                     if "joints" in g.extra and hasattr(model, "perturbed_q"):
                         init_joints = model.perturbed_q(g.extra["joints"], rng, cfg.init_joint_deg)
-                mask = None
+                mask = occluders = None
                 if cfg.oracle_mask:
-                    mask = im.read_mask(g.gt_id, visible=True)
-                    if mask is None:
-                        raise FineposeError(f"{im.scene_dir}: --oracle-mask needs mask_visib/ (run: finepose bop gt-masks)")
+                    mask = visible[g.gt_id]
+                    # An instance segmentation gives the other objects' masks too: where the
+                    # object may be hidden.
+                    occluders = np.zeros_like(mask)
+                    for k, m in visible.items():
+                        if k != g.gt_id:
+                            occluders |= m
                 t0 = time.perf_counter()
                 e = st.estimator.estimate_target(image, im.camera, TargetInput(g.obj_id, model, tuple(box) if box else None, init, mask,
-                                                                               init_joints))
+                                                                               init_joints, occluders))
                 e.time_s = e.time_s or (time.perf_counter() - t0)
                 ests.append(e)
         rows = [target_metrics(st, im, g, e, depth) for g, e in zip(targets, ests)]

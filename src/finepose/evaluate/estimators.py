@@ -38,6 +38,8 @@ def coerce_option(name: str, value: Any, default: Any, annotation: Any = "") -> 
         if isinstance(default, tuple):
             return ()
         raise FineposeError(f"option {name} cannot be none")
+    if default is None and str(annotation).startswith("bool"):
+        default = False  # "bool | None": a boolean when given
     try:
         if isinstance(default, bool):
             if isinstance(value, bool):
@@ -70,6 +72,7 @@ class TargetInput:
     init_pose: Pose | None = None
     mask: np.ndarray | None = None
     init_joints: dict[str, float] | None = None  # articulated objects, refine tier
+    occluders: np.ndarray | None = None  # with the oracle mask: the other objects' visible masks
 
 
 class Estimator:

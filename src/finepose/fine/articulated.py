@@ -24,6 +24,7 @@ from finepose.errors import FineposeError
 from finepose.estimate import Estimate
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose, rotation_exp, rotation_log
+from finepose.fine.evidence import pixel_values
 from finepose.geometry.projection import backproject
 from finepose.models.articulated import ArticulatedModel
 from finepose.render.contour import _oriented, _outer_boundary, resample_closed, tangent_angles
@@ -105,9 +106,12 @@ def _apply(pose: Pose, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def silhouette_iou_articulated(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose,
-                               q: Mapping[str, float], mask: np.ndarray) -> float:
-    """IoU of the articulated silhouette at (``pose``, ``q``) with an observed mask (H, W)."""
+                               q: Mapping[str, float], mask: np.ndarray, hidden: np.ndarray | None = None) -> float:
+    """IoU of the articulated silhouette at (``pose``, ``q``) with an observed mask (H, W); its
+    pixels in ``hidden`` (H, W bool, under other things seen) outside the mask do not count."""
     sil = render_articulated(renderer, camera, model, pose, q)[0].mask > 0
+    if hidden is not None:
+        sil &= ~(hidden & ~mask)
     union = np.logical_or(sil, mask).sum()
     return float(np.logical_and(sil, mask).sum() / union) if union else 0.0
 
@@ -143,6 +147,8 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
         gate = max(10.0, 0.25 * span)
         # Model -> image: each model contour point to its oriented nearest observed point.
         ok_m = ~c.outside
+        if ev.hidden is not None:
+            ok_m &= ~pixel_values(ev.hidden, c.points)  # may lie under something in front
         mi, _ = dense.match(c.points[ok_m], c.tangents[ok_m], gate)
         m_sel = np.nonzero(ok_m)[0][mi >= 0]
         m_tgt = dense.points[mi[mi >= 0]]
@@ -197,7 +203,7 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
         if rnd >= rigid_rounds + 3 and abs(trace[-2] - trace[-1]) < 0.02:
             break
     q_final = model.q_dict(qv)
-    score = silhouette_iou_articulated(renderer, camera, model, pose, q_final, ev.mask)
+    score = silhouette_iou_articulated(renderer, camera, model, pose, q_final, ev.mask, ev.hidden)
     return Estimate(model.obj_id, pose, score=score, time_s=time.perf_counter() - t0, box=tuple(box) if box is not None else None,
                     iterations=len(trace), error_trace=trace, extra={"joints": q_final})
 
@@ -210,6 +216,7 @@ def refine_articulated(
     init_joints: Mapping[str, float] | None = None,
     mask: np.ndarray | None = None,
     box: Sequence[float] | None = None,
+    occluders: np.ndarray | None = None,
     renderer: Renderer | None = None,
     n_points: int = 200,
     rounds: int = 12,
@@ -226,7 +233,8 @@ def refine_articulated(
     pose and configuration (default: every joint at 0 or mid-range).
 
     ``mask`` is the object's visible mask if known; otherwise it is segmented with GrabCut seeded by
-    the silhouette at the start. ``joints=False`` keeps the joint values fixed (rigid alignment,
+    the silhouette at the start. ``occluders`` (H, W bool): other things seen in the image, under
+    which the object may lie (as in :func:`finepose.fine.refine`). ``joints=False`` keeps the joint values fixed (rigid alignment,
     for comparison). ``init_uncertainty`` is the prior on the initial pose as in
     :func:`finepose.fine.refine`; ``rigid_rounds`` first rounds hold the joints. When the result's
     silhouette IoU with the mask is below ``restart_below``, the alignment restarts with each joint
@@ -250,6 +258,9 @@ def refine_articulated(
         return failed(f"the initial pose is behind the camera (t_z = {init_pose.t[2]:.1f} mm)")
     bx = tuple(box) if box is not None else None
     try:
+        if occluders is not None:
+            camera.check_image(occluders, "occluders")
+            occluders = np.asarray(occluders, bool)
         if mask is not None:
             camera.check_image(mask, "mask")
             obs = np.asarray(mask, bool)
@@ -257,7 +268,7 @@ def refine_articulated(
             posed = model.posed(q0)
             obs = segment_object(image, camera, posed, init_pose, renderer, bx, **SEGMENTATION)
             renderer.forget(posed)
-        ev = gather_evidence(obs, bx, n_points)
+        ev = gather_evidence(obs, bx, n_points, occluders)
     except FineposeError as exc:
         return failed(str(exc))
     args = (ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px, rigid_rounds, t0, outside_falloff)
@@ -279,7 +290,7 @@ def refine_articulated(
             posed = model.posed(best.extra["joints"])
             obs = segment_object(image, camera, posed, best.pose, renderer, bx, **SEGMENTATION)
             renderer.forget(posed)
-            ev2 = gather_evidence(obs, bx, n_points)
+            ev2 = gather_evidence(obs, bx, n_points, occluders)
             again = _align(image, camera, model, best.pose, best.extra["joints"], ev2, renderer, n_points, rounds,
                            init_uncertainty, joints, huber_px, 0, t0, outside_falloff)
             if again.ok:

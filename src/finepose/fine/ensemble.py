@@ -65,29 +65,29 @@ def ensemble_matches(
     """Keep, for each model point, the matches of the sources that agree: their image points fall in
     one k-means cluster of the image contour. Of those, the image point closest to the model
     point's projection (smallest reprojection error) is kept (thesis §3.2.2.4)."""
-    from sklearn.cluster import KMeans
+    from scipy.cluster.vq import kmeans2
 
     k = int(min(n_clusters, max(2, len(image_pts) // 4)))
-    labels = KMeans(n_clusters=k, n_init=1, random_state=seed, max_iter=50).fit_predict(image_pts)
+    _, labels = kmeans2(np.asarray(image_pts, float), k, iter=50, minit="++", seed=seed)
     cand: dict[int, list[tuple[int, float]]] = {}
     for m in per_source.values():
-        for mi, ii, q in zip(m.model_idx, m.image_idx, m.quality):
-            cand.setdefault(int(mi), []).append((int(ii), float(q)))
+        for mi, ii, q in zip(m.model_idx.tolist(), m.image_idx.tolist(), m.quality.tolist()):
+            cand.setdefault(mi, []).append((ii, q))
     mi_out, ii_out, q_out = [], [], []
     for mi, lst in cand.items():
         if len(lst) < 2:
             continue
-        labs = [labels[i] for i, _ in lst]
-        vals, counts = np.unique(labs, return_counts=True)
-        if counts.max() < 2:
+        labs = [int(labels[i]) for i, _ in lst]
+        lab = min(set(labs), key=lambda v: (-labs.count(v), v))  # most votes, then the lowest label
+        votes = labs.count(lab)
+        if votes < 2:
             continue
-        lab = vals[np.argmax(counts)]
         agree = [(i, q) for (i, q), l in zip(lst, labs) if l == lab]
-        errs = [np.linalg.norm(image_pts[i] - projected_model[mi]) for i, _ in agree]
+        errs = [float(np.hypot(*(image_pts[i] - projected_model[mi]))) for i, _ in agree]
         j = int(np.argmin(errs))
         mi_out.append(mi)
         ii_out.append(agree[j][0])
-        q_out.append(np.mean([q for _, q in agree]) * counts.max() / len(per_source))
+        q_out.append(float(np.mean([q for _, q in agree])) * votes / len(per_source))
     if not mi_out:
         return Matches(np.zeros(0, int), np.zeros(0, int), np.zeros(0))
     return Matches(np.array(mi_out), np.array(ii_out), np.array(q_out))

@@ -12,7 +12,7 @@ from finepose.evaluate.estimators import Estimator, TargetInput, coerce_option, 
 def _refine_options() -> dict[str, inspect.Parameter]:
     from finepose.fine.refine import refine
 
-    skip = {"image", "camera", "model", "init_pose", "mask", "box", "renderer", "init_joints"}
+    skip = {"image", "camera", "model", "init_pose", "mask", "box", "occluders", "renderer", "init_joints"}
     return {k: p for k, p in inspect.signature(refine).parameters.items() if k not in skip}
 
 
@@ -40,4 +40,4 @@ class FineEstimator(Estimator):
         from finepose.fine.refine import refine
 
         return refine(image, camera, target.model, target.init_pose, mask=target.mask, box=target.box,
-                      init_joints=target.init_joints, **self.options)
+                      occluders=target.occluders, init_joints=target.init_joints, **self.options)

@@ -28,6 +28,7 @@ class Evidence:
     dense: Contour            # every boundary pixel, for nearest-point queries
     sampled: Contour          # evenly resampled, for the shape features
     box: tuple[float, float, float, float] | None
+    hidden: np.ndarray | None = None  # (H, W) bool: where the object may lie under other things seen (hidden_region)
 
 
 def _largest_component(mask: np.ndarray, prefer: np.ndarray | None = None) -> np.ndarray:
@@ -277,17 +278,48 @@ def segment_object(
     return _largest_component(full, prefer=seed.sil)
 
 
-def gather_evidence(mask: np.ndarray, box: tuple[float, float, float, float] | None, n_points: int) -> Evidence:
-    """Dense and sampled contours of a visible mask; stretches on the image border or along the
-    box border are flagged occluded (the object may go on past them)."""
+def pixel_values(grid: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Values of an (H, W) array at image points ``uv`` (N, 2) px; False / 0 off the image."""
+    ij = np.floor(uv).astype(int)
+    H, W = grid.shape
+    inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < W) & (ij[:, 1] < H)
+    out = np.zeros(len(uv), grid.dtype)
+    out[inside] = grid[ij[inside, 1], ij[inside, 0]]
+    return out
+
+
+OCCLUDER_RADIUS_PX = 2.5
+
+
+def hidden_region(occluders: np.ndarray, mask: np.ndarray, radius_px: float = OCCLUDER_RADIUS_PX) -> np.ndarray:
+    """(H, W) bool: where the object may lie hidden under other things seen in the image
+    (``occluders``, e.g. the other objects' visible masks) — those pixels outside the object's
+    ``mask``, grown by ``radius_px`` (the stretch of the object's outline flagged occluded next to
+    them; :func:`gather_evidence`)."""
+    import cv2
+
+    other = np.asarray(occluders, bool) & ~np.asarray(mask, bool)
+    if not other.any():
+        return other
+    dist = cv2.distanceTransform(np.where(other, 0, 255).astype(np.uint8), cv2.DIST_L2, 5)
+    return dist <= radius_px
+
+
+def gather_evidence(mask: np.ndarray, box: tuple[float, float, float, float] | None, n_points: int,
+                    occluders: np.ndarray | None = None) -> Evidence:
+    """Dense and sampled contours of a visible mask; stretches on the image border, along the
+    box border or next to ``occluders`` (H, W bool: other things seen in front, e.g. the other
+    objects' masks) are flagged occluded (the object may go on past them)."""
     if mask.sum() < MIN_MASK_PX:
         raise FineposeError(f"the object's mask has {int(mask.sum())} pixels (fewer than {MIN_MASK_PX}): too small to align")
     ys, xs = np.nonzero(mask)
     perimeter = int(max(64, 2 * (np.ptp(xs) + np.ptp(ys)) + 8))
     # Along the box border only where the contour runs on it (a cut), not where it just touches it.
-    dense = mask_contour(mask, perimeter, box=box, border_px=0.6)
-    sampled = mask_contour(mask, n_points, box=box, border_px=0.6)
-    return Evidence(mask=mask, dense=dense, sampled=sampled, box=box)
+    kw = dict(box=box, border_px=0.6, occluders=occluders, occluder_radius_px=OCCLUDER_RADIUS_PX)
+    dense = mask_contour(mask, perimeter, **kw)
+    sampled = mask_contour(mask, n_points, **kw)
+    hidden = hidden_region(occluders, mask) if occluders is not None else None
+    return Evidence(mask=mask, dense=dense, sampled=sampled, box=box, hidden=hidden)
 
 
 class EdgeMap:

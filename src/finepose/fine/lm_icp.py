@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from finepose.fine.evidence import pixel_values
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose, rotation_exp, rotation_log
 from finepose.models.object_model import ObjectModel
@@ -200,6 +201,7 @@ def lm_icp(
     photo_weight: float = 1.0,
     box: tuple[float, float, float, float] | None = None,
     box_weight: float = 200.0,
+    hidden: np.ndarray | None = None,
 ) -> IcpResult:
     """Refine ``init_pose`` by LM-ICP against the observed contour in ``evidence``.
 
@@ -242,6 +244,9 @@ def lm_icp(
             silhouette's extremes are pulled to its four sides, robustly (a side passed by far,
             where something hides the object, pulls little).
         box_weight: weight of each side, in contour points.
+        hidden: (H, W) bool, pixels where something else is seen (other objects, see
+            :func:`~finepose.fine.evidence.hidden_region`): model contour points projecting there may
+            lie under it and pull nothing.
     """
     pose = init_pose
     prior_R, prior_t = init_pose.R, init_pose.t
@@ -274,6 +279,8 @@ def lm_icp(
         ev = ImageEvidence(img_pts, evidence.tangents, img_n, ~free, aw_img)
         idx, _ = ev.match(uv, ang, gate)
         ok = idx >= 0
+        if hidden is not None:
+            ok &= ~pixel_values(hidden, uv)
         if ok.sum() < 8:
             break
         q, n = img_pts[idx[ok]], img_n[idx[ok]]

@@ -13,7 +13,8 @@ from finepose.estimate import Estimate
 from finepose.evaluate.metrics import contour_re_rmse
 from finepose.fine.ensemble import FEATURES, ensemble_matches, prosac_inliers, source_matches
 from finepose.fine.evidence import (
-    SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, gather_evidence, segment_object,
+    SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, gather_evidence, pixel_values,
+    segment_object,
 )
 from finepose.fine.features import Matches
 from finepose.fine.lm_icp import ImageEvidence, IcpResult, lm_icp
@@ -26,13 +27,16 @@ from finepose.render.renderer import Renderer, default_renderer
 SOURCES = ("bhog", "shape-context", "chamfer")
 
 
-def _window_iou(res, offset: tuple[int, int], mask: np.ndarray) -> float:
-    """IoU of a window render's silhouette (top-left pixel ``offset``) with a mask (H, W)."""
+def _window_iou(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarray | None = None) -> float:
+    """IoU of a window render's silhouette (top-left pixel ``offset``) with a mask (H, W); the
+    silhouette's pixels in ``hidden`` (H, W; where other things are seen) do not count."""
     x0, y0 = offset
     H, W = mask.shape
     h, w = res.mask.shape
     ix0, iy0, ix1, iy1 = max(x0, 0), max(y0, 0), min(x0 + w, W), min(y0 + h, H)
     sil = res.mask[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] > 0 if (ix1 > ix0 and iy1 > iy0) else np.zeros((0, 0), bool)
+    if hidden is not None and sil.size:
+        sil = sil & ~(hidden[iy0:iy1, ix0:ix1] & ~mask[iy0:iy1, ix0:ix1])
     inter = int(np.logical_and(sil, mask[iy0:iy1, ix0:ix1]).sum()) if sil.size else 0
     union = int(mask.sum()) + int(sil.sum()) - inter  # in the image: no mask can show what is off it
     return float(inter / union) if union else 0.0
@@ -44,18 +48,21 @@ def silhouette_iou(renderer: Renderer, camera: Camera, model: ObjectModel, pose:
     return _window_iou(res, offset, mask)
 
 
-def _fit(renderer, camera, model, pose, mask, edges, n_points: int = 120):
+def _fit(renderer, camera, model, pose, mask, edges, n_points: int = 120, hidden: np.ndarray | None = None):
     """(combined score, silhouette IoU with the mask, edge support, model contour or None) from one
     render: the combination ranks hypotheses and is the confidence reported; edge support is the
-    share of the silhouette's contour that an image edge running the same way backs."""
+    share of the silhouette's contour that an image edge running the same way backs. Silhouette
+    pixels and contour points in ``hidden`` (H, W bool, where other things are seen) do not count."""
     res, offset = renderer.render_window(camera, model, pose, margin_px=1)
-    iou = _window_iou(res, offset, mask)
+    iou = _window_iou(res, offset, mask, hidden)
     try:
         c = contour_from_render(res, offset, camera, pose, n_points, model.name)
     except FineposeError:
         return 0.5 * iou, iou, 0.0, None
     normals = np.column_stack([np.sin(c.tangents), -np.cos(c.tangents)])
     vis = ~c.occluded
+    if hidden is not None:
+        vis &= ~pixel_values(hidden, c.points)
     sup = edges.support(c.points[vis], normals[vis])
     return 0.5 * (iou + sup), iou, sup, c
 
@@ -89,14 +96,18 @@ def shading_agreement(renderer: Renderer, camera: Camera, model: ObjectModel, po
 
 def feature_anchors(
     renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, ev: Evidence, features: str, n_points: int,
+    hidden: np.ndarray | None = None,
 ) -> tuple[tuple[np.ndarray, np.ndarray] | None, dict[str, int]]:
     """3D-2D anchor correspondences from the chosen shape features at ``pose`` (after PROSAC and, for
-    ``ensemble``, the k-means agreement), and how many each source kept."""
+    ``ensemble``, the k-means agreement), and how many each source kept; model contour points in
+    ``hidden`` (H, W bool) take no part."""
     mc = model_contour(renderer, camera, model, pose, n_points)
     mp = mc.points
     mang = tangent_angles(mp, 2)
     ip, iang = ev.sampled.points, ev.sampled.tangents
     m_ok, i_ok = ~mc.occluded, ~ev.sampled.occluded
+    if hidden is not None:
+        m_ok = m_ok & ~pixel_values(hidden, mp)
     names = SOURCES if features == "ensemble" else (features,)
     kept: dict[str, Matches] = {}
     for name in names:
@@ -131,10 +142,11 @@ def refine(
     init_pose: Pose,
     mask: np.ndarray | None = None,
     box: Sequence[float] | None = None,
+    occluders: np.ndarray | None = None,
     features: str = "ensemble",
     renderer: Renderer | None = None,
     n_points: int = 120,
-    hypotheses: bool = False,
+    hypotheses: bool | None = None,
     spread_deg: float = 10.0,
     max_iterations: int = 30,
     segment_rounds: int = 1,
@@ -149,6 +161,7 @@ def refine(
     segment_iterations: int = 2,
     other_starts: Sequence[Pose] = (),
     screen_iterations: int = 8,
+    hypothesis_score: float = 0.8,
     init_joints: Mapping[str, float] | None = None,
     articulate: bool = True,
 ) -> Estimate:
@@ -163,10 +176,22 @@ def refine(
         mask: the object's visible mask (H, W) if known; otherwise it is segmented from the image,
             seeded by the silhouette at ``init_pose`` (and re-segmented from the refined pose).
         box: ``(x, y, w, h)`` box of the object's visible part, if known.
+        occluders: (H, W) bool, pixels where other things are seen (e.g. the other objects'
+            masks from an instance segmentation), if known: the object's outline next to them is
+            taken as possibly hidden, and the model may extend under them.
         features: correspondence source for the anchors: ``bhog``, ``shape-context``, ``chamfer``,
             ``ensemble`` (all three, agreement by k-means) or ``none`` (contour ICP alone).
         hypotheses: also start from the pose turned by +-``spread_deg`` out of plane and from its
-            discrete-symmetry images, keeping the best fit.
+            discrete-symmetry images, keeping the best fit; None: when a mask is given (the fit
+            score ranks them well against a true mask, not against a segmentation seeded at
+            ``init_pose``: measured with oracle masks on synthetic LM-O scenes, ADD-S 0.949 ->
+            0.980; without masks on real LM-O, AR_MSPD 0.867 -> 0.855).
+        other_starts: more starting poses as plausible as ``init_pose`` (e.g. from exemplars):
+            all are aligned for ``screen_iterations`` LM-ICP iterations and the best is finished
+            (its index, ``init_pose`` being 0, is ``extra["start"]``).
+        hypothesis_score: the hypotheses are tried only when the fit from the given start(s)
+            scores below this (1: always), screened and finished the same way. (Synthetic LM-O
+            scenes, oracle masks: 0.8 tries them for 30% of the objects and keeps their gain.)
         init_uncertainty: ``(rotation deg, sideways x diameter, depth x z)``, one standard
             deviation of the initial pose's error, as a prior in LM-ICP; None for no prior. A
             refinement that fits the image (edges and mask) worse than the initial pose is
@@ -199,7 +224,7 @@ def refine(
     if isinstance(model, ArticulatedModel):
         from finepose.fine.articulated import refine_articulated
 
-        return refine_articulated(image, camera, model, init_pose, init_joints, mask=mask, box=box, renderer=renderer,
+        return refine_articulated(image, camera, model, init_pose, init_joints, mask=mask, box=box, occluders=occluders, renderer=renderer,
                                   init_uncertainty=init_uncertainty, joints=articulate)
     t0 = time.perf_counter()
     if features not in FEATURES + ("none",):
@@ -228,7 +253,10 @@ def refine(
         else:
             seed_pose = box_aligned_pose(camera, model, init_pose, box) if box is not None else init_pose
             obs = segment_object(image, camera, model, seed_pose, renderer, box, **segmentation)
-        ev = gather_evidence(obs, box, n_points)
+        if occluders is not None:
+            camera.check_image(occluders, "occluders")
+            occluders = np.asarray(occluders, bool)
+        ev = gather_evidence(obs, box, n_points, occluders)
     except FineposeError as exc:
         return failed(str(exc))
 
@@ -243,46 +271,79 @@ def refine(
     if init_uncertainty is not None:
         r_deg, xy_frac, z_frac = init_uncertainty
         prior = (np.radians(r_deg), xy_frac * model.diameter_mm, z_frac * float(init_pose.t[2]))
-    init_score = _fit(renderer, camera, model, init_pose, ev.mask, edges, n_points)
+    hidden = ev.hidden
+    init_score = _fit(renderer, camera, model, init_pose, ev.mask, edges, n_points, hidden)
     rounds = 1 if mask is not None else max(1, segment_rounds)
     best_pose, best_fit, best_score, best_contour = init_pose, None, -1.0, None
     total_iters = 0
-    starts = (_hypotheses(init_pose, model, spread_deg) if hypotheses else [init_pose]) + list(other_starts)
+    if hypotheses is None:
+        hypotheses = mask is not None
+    primary = [init_pose] + list(other_starts)
+    variants = _hypotheses(init_pose, model, spread_deg)[1:] if hypotheses else []
     for rnd in range(rounds):
         if rnd > 0:
             try:  # re-segment with the refined silhouette as the prior
-                ev = gather_evidence(segment_object(image, camera, model, best_pose, renderer, box, **segmentation), box, n_points)
+                ev = gather_evidence(segment_object(image, camera, model, best_pose, renderer, box, **segmentation), box, n_points,
+                                     occluders)
+                hidden = ev.hidden
             except FineposeError:
                 break
-            starts = [best_pose]
+            primary, variants = [best_pose], []
         dense = ImageEvidence.from_contour(ev.dense)
-        screened: list[tuple[float, int, IcpResult]] = []
-        for k, start in enumerate(starts):
+        icp = dict(n_points=n_points, prior_sigma=prior, edges=edges if interior_edges else None, photo=photo,
+                   box=box if (box_term and mask is None) else None, hidden=hidden)
+
+        def attempt(start: Pose, iterations: int, anchored: bool = True):
             try:
-                anchors, counts = (None, {}) if features == "none" else feature_anchors(renderer, camera, model, start, ev, features, n_points)
+                anchors, counts = (None, {}) if (features == "none" or not anchored) else \
+                    feature_anchors(renderer, camera, model, start, ev, features, n_points, hidden)
             except FineposeError:
-                continue
-            if k == 0:
-                info["matches"] = counts
-            short = len(starts) > 1
-            fit = lm_icp(renderer, camera, model, start, dense, anchors=anchors, n_points=n_points,
-                         max_iterations=screen_iterations if short else max_iterations, prior_sigma=prior,
-                         edges=edges if interior_edges else None, photo=photo,
-                         box=box if (box_term and mask is None) else None)
+                return None
+            fit = lm_icp(renderer, camera, model, start, dense, anchors=anchors, max_iterations=iterations, **icp)
+            return _fit(renderer, camera, model, fit.pose, ev.mask, edges, n_points, hidden), fit, counts
+
+        def screen_and_finish(cands: list[tuple[int, Pose]], anchored: bool):
+            """Each start aligned briefly, the best fit finished: (fit, result, start index) or None."""
+            nonlocal total_iters
+            screened = []
+            for k, start in cands:
+                r = attempt(start, screen_iterations, anchored)
+                if r is not None:
+                    total_iters += r[1].iterations
+                    screened.append((r[0], r[1], k))
+                    if k == 0 and rnd == 0:
+                        info["matches"] = r[2]
+            if not screened:
+                return None
+            _, fit, k = max(screened, key=lambda x: x[0][0])
+            fit = lm_icp(renderer, camera, model, fit.pose, dense, max_iterations=max_iterations, **icp)
             total_iters += fit.iterations
-            screened.append((_fit(renderer, camera, model, fit.pose, ev.mask, edges, n_points), k, fit))
-        if not screened:
+            return _fit(renderer, camera, model, fit.pose, ev.mask, edges, n_points, hidden), fit, k
+
+        # The given starts (equally plausible) are screened together, or a single one runs to the
+        # end; its turned variants only when that fit scores below ``hypothesis_score`` (screened
+        # by contour ICP alone: anchors per start cost ~0.1 s and changed nothing measurable).
+        results: list[tuple[tuple, IcpResult, int]] = []
+        if len(primary) == 1:
+            first = attempt(primary[0], max_iterations)
+            if first is not None:
+                total_iters += first[1].iterations
+                if rnd == 0:
+                    info["matches"] = first[2]
+                first = (first[0], first[1], 0)
+        else:
+            first = screen_and_finish(list(enumerate(primary)), anchored=True)
+        if first is not None:
+            results.append(first)
+        if variants and (first is None or first[0][0] < hypothesis_score):
+            more = screen_and_finish([(len(primary) + i, v) for i, v in enumerate(variants)], anchored=False)
+            if more is not None:
+                results.append(more)
+        if not results:
             return failed("the model contour could not be matched to the image (it projects outside the view)")
-        screened.sort(key=lambda x: -x[0][0])
-        scored, k_best, fit = screened[0]
+        scored, fit, k_best = max(results, key=lambda x: x[0][0])
         if rnd == 0:
             info["start"] = k_best
-        if len(starts) > 1:  # finish the best screened start
-            fit = lm_icp(renderer, camera, model, fit.pose, dense, n_points=n_points, max_iterations=max_iterations, prior_sigma=prior,
-                         edges=edges if interior_edges else None, photo=photo,
-                         box=box if (box_term and mask is None) else None)
-            total_iters += fit.iterations
-            scored = _fit(renderer, camera, model, fit.pose, ev.mask, edges, n_points)
         score = scored[0]
         if score >= best_score or rnd > 0:
             best_pose, best_fit, best_score, best_contour = fit.pose, fit, score, scored[3]
@@ -295,7 +356,10 @@ def refine(
         best_pose, best_score, best_contour = init_pose, init_score[0], init_score[3]
     re = rmse = float("nan")
     if best_contour is not None:
-        re, rmse = contour_re_rmse(best_contour.points, ev.sampled.points[~ev.sampled.occluded], ~best_contour.occluded)
+        seen = ~best_contour.occluded
+        if hidden is not None:
+            seen &= ~pixel_values(hidden, best_contour.points)  # the model may lie under occluders there
+        re, rmse = contour_re_rmse(best_contour.points, ev.sampled.points[~ev.sampled.occluded], seen)
     model = full_model
     return Estimate(
         obj_id=model.obj_id, pose=best_pose, score=float(best_score), time_s=time.perf_counter() - t0,
