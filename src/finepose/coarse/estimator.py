@@ -97,7 +97,10 @@ class NearestExemplarEstimator(Estimator):
 @register_estimator
 class PipelineEstimator(NearestExemplarEstimator):
     """Coarse hypotheses from the exemplars, the best ``top_k`` refined together (all as starts of
-    one refinement), the best fit kept."""
+    one refinement), the best fit kept. ``top_k`` defaults to 20 in the box tier (real LM-O:
+    AR_MSPD 0.531 / 0.538 / 0.559 / 0.598 with 5 / 6 / 10 / 20 starts, 0.64 -> 1.37 s per object:
+    the exemplar ranking is weak, the fit score picks the right start when one is there) and to
+    :class:`~finepose.pipeline.PipelineOptions`' 3 in the full tier (its time per image)."""
 
     name = "pipeline"
     tiers = ("box", "full")
@@ -106,7 +109,7 @@ class PipelineEstimator(NearestExemplarEstimator):
     def __init__(self, models, library: str | None = None, views: str = "thesis", top_k: int | None = None, features: str = "none",
                  silhouette_weight: float = 0.0, **kw):
         super().__init__(models, library=library, views=views, silhouette_weight=silhouette_weight, **kw)
-        self.top_k = int(top_k) if top_k is not None else 5
+        self.top_k = int(top_k) if top_k is not None else 20
         self.features = features
         self.pipeline_options.features = features
         if top_k is not None:
