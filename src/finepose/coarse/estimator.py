@@ -98,7 +98,8 @@ class NearestExemplarEstimator(Estimator):
 class PipelineEstimator(NearestExemplarEstimator):
     """Coarse hypotheses from the exemplars, the best ``top_k`` refined together (all as starts of
     one refinement), the best fit kept. ``top_k`` defaults to 20 in the box tier (real LM-O:
-    AR_MSPD 0.531 / 0.538 / 0.559 / 0.598 with 5 / 6 / 10 / 20 starts, 0.64 -> 1.37 s per object:
+    AR_MSPD 0.531 / 0.538 / 0.559 / 0.598 with 5 / 6 / 10 / 20 starts, 0.64 -> 1.37 s per object;
+    40 starts screened for 4 iterations instead of 8: 0.608 at 1.59 s:
     the exemplar ranking is weak, the fit score picks the right start when one is there) and to
     :class:`~finepose.pipeline.PipelineOptions`' 3 in the full tier (its time per image)."""
 
@@ -133,7 +134,8 @@ class PipelineEstimator(NearestExemplarEstimator):
         # on real LM-O, AR_MSPD 0.523 against 0.477 with GrabCut and its wide seed margins (prior
         # widths 0.08 / 0.12 / 0.16 of the object's size: 0.523 / 0.516 / 0.529).
         best = refine(image, camera, target.model, hyps[0].pose, mask=target.mask, box=target.box, features=self.features,
-                      init_uncertainty=(30.0, 0.3, 0.3), other_starts=[h.pose for h in hyps[1:]])
+                      init_uncertainty=(30.0, 0.3, 0.3), other_starts=[h.pose for h in hyps[1:]],
+                      screen_iterations=self.pipeline_options.screen_iterations)
         if not best.ok:
             best.time_s = time.perf_counter() - t0
             return best
