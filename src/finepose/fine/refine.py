@@ -185,7 +185,7 @@ def refine(
             discrete-symmetry images, keeping the best fit; None: when a mask is given (the fit
             score ranks them well against a true mask, not against a segmentation seeded at
             ``init_pose``: measured with oracle masks on synthetic LM-O scenes, ADD-S 0.949 ->
-            0.980; without masks on real LM-O, AR_MSPD 0.867 -> 0.855).
+            0.970; without masks on real LM-O, AR_MSPD 0.867 -> 0.855).
         other_starts: more starting poses as plausible as ``init_pose`` (e.g. from exemplars):
             all are aligned for ``screen_iterations`` LM-ICP iterations and the best is finished
             (its index, ``init_pose`` being 0, is ``extra["start"]``).
@@ -247,15 +247,15 @@ def refine(
     segmentation = dict(method=segment_method, max_side_px=segment_max_side_px, prior_width=segment_prior_width,
                         margins=segment_margins, iterations=segment_iterations)
     try:
+        if occluders is not None:
+            camera.check_image(occluders, "occluders")
+            occluders = np.asarray(occluders, bool)
         if mask is not None:
             camera.check_image(mask, "mask")
             obs = np.asarray(mask, bool)
         else:
             seed_pose = box_aligned_pose(camera, model, init_pose, box) if box is not None else init_pose
             obs = segment_object(image, camera, model, seed_pose, renderer, box, **segmentation)
-        if occluders is not None:
-            camera.check_image(occluders, "occluders")
-            occluders = np.asarray(occluders, bool)
         ev = gather_evidence(obs, box, n_points, occluders)
     except FineposeError as exc:
         return failed(str(exc))
