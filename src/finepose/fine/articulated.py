@@ -24,10 +24,9 @@ from finepose.errors import FineposeError
 from finepose.estimate import Estimate
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose, rotation_exp, rotation_log
-from finepose.fine.evidence import pixel_values
 from finepose.geometry.projection import backproject
 from finepose.models.articulated import ArticulatedModel
-from finepose.render.contour import _oriented, _outer_boundary, resample_closed, tangent_angles
+from finepose.render.contour import _oriented, _outer_boundary, pixel_values, resample_closed, tangent_angles
 from finepose.render.renderer import RenderResult, Renderer, default_renderer
 
 # The segmentation without a mask: GrabCut with wide seed margins, because the seed silhouette is

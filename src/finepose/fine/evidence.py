@@ -16,7 +16,7 @@ from finepose.errors import FineposeError
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose
 from finepose.models.object_model import ObjectModel
-from finepose.render.contour import Contour, mask_contour
+from finepose.render.contour import Contour, hidden_region, mask_contour, pixel_values
 from finepose.render.renderer import Renderer
 
 MIN_MASK_PX = 30
@@ -28,7 +28,7 @@ class Evidence:
     dense: Contour            # every boundary pixel, for nearest-point queries
     sampled: Contour          # evenly resampled, for the shape features
     box: tuple[float, float, float, float] | None
-    hidden: np.ndarray | None = None  # (H, W) bool: where the object may lie under other things seen (hidden_region)
+    hidden: np.ndarray | None = None  # (H, W) bool: where the object may lie under other things seen (render.contour.hidden_region)
 
 
 def _largest_component(mask: np.ndarray, prefer: np.ndarray | None = None) -> np.ndarray:
@@ -278,31 +278,7 @@ def segment_object(
     return _largest_component(full, prefer=seed.sil)
 
 
-def pixel_values(grid: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Values of an (H, W) array at image points ``uv`` (N, 2) px; False / 0 off the image."""
-    ij = np.floor(uv).astype(int)
-    H, W = grid.shape
-    inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < W) & (ij[:, 1] < H)
-    out = np.zeros(len(uv), grid.dtype)
-    out[inside] = grid[ij[inside, 1], ij[inside, 0]]
-    return out
-
-
 OCCLUDER_RADIUS_PX = 2.5
-
-
-def hidden_region(occluders: np.ndarray, mask: np.ndarray, radius_px: float = OCCLUDER_RADIUS_PX) -> np.ndarray:
-    """(H, W) bool: where the object may lie hidden under other things seen in the image
-    (``occluders``, e.g. the other objects' visible masks) — those pixels outside the object's
-    ``mask``, grown by ``radius_px`` (the stretch of the object's outline flagged occluded next to
-    them; :func:`gather_evidence`)."""
-    import cv2
-
-    other = np.asarray(occluders, bool) & ~np.asarray(mask, bool)
-    if not other.any():
-        return other
-    dist = cv2.distanceTransform(np.where(other, 0, 255).astype(np.uint8), cv2.DIST_L2, 5)
-    return dist <= radius_px
 
 
 def gather_evidence(mask: np.ndarray, box: tuple[float, float, float, float] | None, n_points: int,
@@ -315,10 +291,13 @@ def gather_evidence(mask: np.ndarray, box: tuple[float, float, float, float] | N
     ys, xs = np.nonzero(mask)
     perimeter = int(max(64, 2 * (np.ptp(xs) + np.ptp(ys)) + 8))
     # Along the box border only where the contour runs on it (a cut), not where it just touches it.
-    kw = dict(box=box, border_px=0.6, occluders=occluders, occluder_radius_px=OCCLUDER_RADIUS_PX)
-    dense = mask_contour(mask, perimeter, **kw)
-    sampled = mask_contour(mask, n_points, **kw)
-    hidden = hidden_region(occluders, mask) if occluders is not None else None
+    dense = mask_contour(mask, perimeter, box=box, border_px=0.6)
+    sampled = mask_contour(mask, n_points, box=box, border_px=0.6)
+    hidden = None
+    if occluders is not None:
+        hidden = hidden_region(occluders, mask, OCCLUDER_RADIUS_PX)  # once for both contours
+        dense.occluded |= pixel_values(hidden, dense.points)
+        sampled.occluded |= pixel_values(hidden, sampled.points)
     return Evidence(mask=mask, dense=dense, sampled=sampled, box=box, hidden=hidden)
 
 

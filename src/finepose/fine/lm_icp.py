@@ -16,11 +16,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from finepose.fine.evidence import pixel_values
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose, rotation_exp, rotation_log
 from finepose.models.object_model import ObjectModel
-from finepose.render.contour import Contour
+from finepose.render.contour import Contour, pixel_values
 from finepose.render.renderer import Renderer
 
 
@@ -168,12 +167,7 @@ class _Silhouette:
 
     def depth_inside(self, pts: np.ndarray) -> np.ndarray:
         """How far (px) each image point lies inside the silhouette (0 on or outside it)."""
-        ij = np.floor(pts - self.offset).astype(int)
-        h, w = self.inside_dist.shape
-        ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
-        out = np.zeros(len(pts))
-        out[ok] = self.inside_dist[ij[ok, 1], ij[ok, 0]]
-        return out
+        return pixel_values(self.inside_dist, pts - self.offset)
 
 
 def lm_icp(
@@ -245,7 +239,7 @@ def lm_icp(
             where something hides the object, pulls little).
         box_weight: weight of each side, in contour points.
         hidden: (H, W) bool, pixels where something else is seen (other objects, see
-            :func:`~finepose.fine.evidence.hidden_region`): model contour points projecting there may
+            :func:`~finepose.render.contour.hidden_region`): model contour points projecting there may
             lie under it and pull nothing.
     """
     pose = init_pose

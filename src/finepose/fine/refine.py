@@ -13,15 +13,14 @@ from finepose.estimate import Estimate
 from finepose.evaluate.metrics import contour_re_rmse
 from finepose.fine.ensemble import FEATURES, ensemble_matches, prosac_inliers, source_matches
 from finepose.fine.evidence import (
-    SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, gather_evidence, pixel_values,
-    segment_object,
+    SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, gather_evidence, segment_object,
 )
 from finepose.fine.features import Matches
 from finepose.fine.lm_icp import ImageEvidence, IcpResult, lm_icp
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose
 from finepose.models.object_model import ObjectModel
-from finepose.render.contour import contour_from_render, model_contour, tangent_angles
+from finepose.render.contour import contour_from_render, model_contour, pixel_values, tangent_angles
 from finepose.render.renderer import Renderer, default_renderer
 
 SOURCES = ("bhog", "shape-context", "chamfer")
@@ -48,13 +47,14 @@ def silhouette_iou(renderer: Renderer, camera: Camera, model: ObjectModel, pose:
     return _window_iou(res, offset, mask)
 
 
-def _fit(renderer, camera, model, pose, mask, edges, n_points: int = 120, hidden: np.ndarray | None = None):
-    """(combined score, silhouette IoU with the mask, edge support, model contour or None) from one
-    render: the combination ranks hypotheses and is the confidence reported; edge support is the
-    share of the silhouette's contour that an image edge running the same way backs. Silhouette
-    pixels and contour points in ``hidden`` (H, W bool, where other things are seen) do not count."""
+def _fit(renderer, camera, model, pose, ev: Evidence, edges, n_points: int = 120):
+    """(combined score, silhouette IoU with the evidence's mask, edge support, model contour or None)
+    from one render: the combination ranks hypotheses and is the confidence reported; edge support
+    is the share of the silhouette's contour that an image edge running the same way backs.
+    Silhouette pixels and contour points in ``ev.hidden`` (under other things seen) do not count."""
+    hidden = ev.hidden
     res, offset = renderer.render_window(camera, model, pose, margin_px=1)
-    iou = _window_iou(res, offset, mask, hidden)
+    iou = _window_iou(res, offset, ev.mask, hidden)
     try:
         c = contour_from_render(res, offset, camera, pose, n_points, model.name)
     except FineposeError:
@@ -96,18 +96,17 @@ def shading_agreement(renderer: Renderer, camera: Camera, model: ObjectModel, po
 
 def feature_anchors(
     renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, ev: Evidence, features: str, n_points: int,
-    hidden: np.ndarray | None = None,
 ) -> tuple[tuple[np.ndarray, np.ndarray] | None, dict[str, int]]:
     """3D-2D anchor correspondences from the chosen shape features at ``pose`` (after PROSAC and, for
     ``ensemble``, the k-means agreement), and how many each source kept; model contour points in
-    ``hidden`` (H, W bool) take no part."""
+    ``ev.hidden`` (under other things seen) take no part."""
     mc = model_contour(renderer, camera, model, pose, n_points)
     mp = mc.points
     mang = tangent_angles(mp, 2)
     ip, iang = ev.sampled.points, ev.sampled.tangents
     m_ok, i_ok = ~mc.occluded, ~ev.sampled.occluded
-    if hidden is not None:
-        m_ok = m_ok & ~pixel_values(hidden, mp)
+    if ev.hidden is not None:
+        m_ok = m_ok & ~pixel_values(ev.hidden, mp)
     names = SOURCES if features == "ensemble" else (features,)
     kept: dict[str, Matches] = {}
     for name in names:
@@ -271,8 +270,7 @@ def refine(
     if init_uncertainty is not None:
         r_deg, xy_frac, z_frac = init_uncertainty
         prior = (np.radians(r_deg), xy_frac * model.diameter_mm, z_frac * float(init_pose.t[2]))
-    hidden = ev.hidden
-    init_score = _fit(renderer, camera, model, init_pose, ev.mask, edges, n_points, hidden)
+    init_score = _fit(renderer, camera, model, init_pose, ev, edges, n_points)
     rounds = 1 if mask is not None else max(1, segment_rounds)
     best_pose, best_fit, best_score, best_contour = init_pose, None, -1.0, None
     total_iters = 0
@@ -285,22 +283,21 @@ def refine(
             try:  # re-segment with the refined silhouette as the prior
                 ev = gather_evidence(segment_object(image, camera, model, best_pose, renderer, box, **segmentation), box, n_points,
                                      occluders)
-                hidden = ev.hidden
             except FineposeError:
                 break
             primary, variants = [best_pose], []
         dense = ImageEvidence.from_contour(ev.dense)
         icp = dict(n_points=n_points, prior_sigma=prior, edges=edges if interior_edges else None, photo=photo,
-                   box=box if (box_term and mask is None) else None, hidden=hidden)
+                   box=box if (box_term and mask is None) else None, hidden=ev.hidden)
 
         def attempt(start: Pose, iterations: int, anchored: bool = True):
             try:
                 anchors, counts = (None, {}) if (features == "none" or not anchored) else \
-                    feature_anchors(renderer, camera, model, start, ev, features, n_points, hidden)
+                    feature_anchors(renderer, camera, model, start, ev, features, n_points)
             except FineposeError:
                 return None
             fit = lm_icp(renderer, camera, model, start, dense, anchors=anchors, max_iterations=iterations, **icp)
-            return _fit(renderer, camera, model, fit.pose, ev.mask, edges, n_points, hidden), fit, counts
+            return _fit(renderer, camera, model, fit.pose, ev, edges, n_points), fit, counts
 
         def screen_and_finish(cands: list[tuple[int, Pose]], anchored: bool):
             """Each start aligned briefly, the best fit finished: (fit, result, start index) or None."""
@@ -318,7 +315,7 @@ def refine(
             _, fit, k = max(screened, key=lambda x: x[0][0])
             fit = lm_icp(renderer, camera, model, fit.pose, dense, max_iterations=max_iterations, **icp)
             total_iters += fit.iterations
-            return _fit(renderer, camera, model, fit.pose, ev.mask, edges, n_points, hidden), fit, k
+            return _fit(renderer, camera, model, fit.pose, ev, edges, n_points), fit, k
 
         # The given starts (equally plausible) are screened together, or a single one runs to the
         # end; its turned variants only when that fit scores below ``hypothesis_score`` (screened
@@ -357,8 +354,8 @@ def refine(
     re = rmse = float("nan")
     if best_contour is not None:
         seen = ~best_contour.occluded
-        if hidden is not None:
-            seen &= ~pixel_values(hidden, best_contour.points)  # the model may lie under occluders there
+        if ev.hidden is not None:
+            seen &= ~pixel_values(ev.hidden, best_contour.points)  # the model may lie under occluders there
         re, rmse = contour_re_rmse(best_contour.points, ev.sampled.points[~ev.sampled.occluded], seen)
     model = full_model
     return Estimate(

@@ -113,7 +113,6 @@ def mask_contour(
         box: ``(x, y, w, h)`` region the mask was cut to; points within ``border_px`` of its border
             are flagged occluded (the object may continue past it). The image border always counts.
     """
-    import cv2
 
     mask = np.asarray(mask, dtype=bool)
     if mask.ndim != 2:
@@ -126,12 +125,32 @@ def mask_contour(
     if box is not None:
         bx, by, bw, bh = box
         occl |= (x < bx + border_px + 0.5) | (y < by + border_px + 0.5) | (x > bx + bw - 0.5 - border_px) | (y > by + bh - 0.5 - border_px)
-    if occluders is not None and np.any(occluders):
-        free = np.where(np.asarray(occluders, dtype=bool) & ~mask, 0, 255).astype(np.uint8)
-        dist = cv2.distanceTransform(free, cv2.DIST_L2, 5)
-        ij = np.clip(np.floor(pts).astype(int), 0, [W - 1, H - 1])
-        occl |= dist[ij[:, 1], ij[:, 0]] <= occluder_radius_px
+    if occluders is not None:
+        occl |= pixel_values(hidden_region(occluders, mask, occluder_radius_px), pts)
     return Contour(points=pts, tangents=tangent_angles(pts, 2), occluded=occl)
+
+
+def pixel_values(grid: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Values of an (H, W) array at image points ``uv`` (N, 2) px; False / 0 off the image."""
+    ij = np.floor(uv).astype(int)
+    H, W = grid.shape
+    inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < W) & (ij[:, 1] < H)
+    out = np.zeros(len(uv), grid.dtype)
+    out[inside] = grid[ij[inside, 1], ij[inside, 0]]
+    return out
+
+
+def hidden_region(occluders: np.ndarray, mask: np.ndarray, radius_px: float = 2.5) -> np.ndarray:
+    """(H, W) bool: where an object may lie hidden under other things seen in the image
+    (``occluders``, e.g. the other objects' visible masks) — those pixels outside the object's
+    ``mask``, grown by ``radius_px``; its outline there is flagged occluded (:func:`mask_contour`)."""
+    import cv2
+
+    other = np.asarray(occluders, bool) & ~np.asarray(mask, bool)
+    if not other.any():
+        return other
+    dist = cv2.distanceTransform(np.where(other, 0, 255).astype(np.uint8), cv2.DIST_L2, 5)
+    return dist <= radius_px
 
 
 def model_contour(
