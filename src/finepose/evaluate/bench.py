@@ -279,12 +279,14 @@ def run_image(job: ImageJob, cfg: EvalConfig) -> dict[str, Any]:
             ests, tp = _match_full(st, im, targets, found)
         else:
             visible: dict[int, np.ndarray] = {}
+            seen = None  # with the oracle mask: every annotated object's visible pixels
             if cfg.oracle_mask:
                 for g in im.gt:
                     m = im.read_mask(g.gt_id, visible=True)
                     if m is None:
                         raise FineposeError(f"{im.scene_dir}: --oracle-mask needs mask_visib/ (run: finepose bop gt-masks)")
                     visible[g.gt_id] = m
+                seen = np.logical_or.reduce(list(visible.values()))
             for g in targets:
                 model = st.models[g.obj_id]
                 box = g.bbox_visib
@@ -299,10 +301,7 @@ def run_image(job: ImageJob, cfg: EvalConfig) -> dict[str, Any]:
                     mask = visible[g.gt_id]
                     # An instance segmentation gives the other objects' masks too: where the
                     # object may be hidden.
-                    occluders = np.zeros_like(mask)
-                    for k, m in visible.items():
-                        if k != g.gt_id:
-                            occluders |= m
+                    occluders = seen & ~mask
                 t0 = time.perf_counter()
                 e = st.estimator.estimate_target(image, im.camera, TargetInput(g.obj_id, model, tuple(box) if box else None, init, mask,
                                                                                init_joints, occluders))
