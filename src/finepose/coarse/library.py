@@ -189,7 +189,7 @@ def fit_gmm(samples: np.ndarray, k: int, seed: int, reg_covar: float = 1.0, samp
 
     Plain NumPy: these fits are small (a few thousand colours, a handful of components) and many
     (four per object segmentation), where scikit-learn's per-call overhead was most of the time
-    (measured: 29 ms per fit against ~3 ms)."""
+    (measured: 29 ms per fit against about 5 ms)."""
     import warnings
 
     from scipy.cluster.vq import kmeans2
