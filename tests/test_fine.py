@@ -328,3 +328,56 @@ def test_refine_lets_the_model_pass_under_known_occluders(renderer, camera, lmo_
     assert M.mspd(untold.pose, truth, pts, camera.K) > 5.0
     bad = refine(scene.rgb, camera, duck, start, mask=visible, occluders=occluder[:100], renderer=renderer)
     assert not bad.ok and "occluders" in bad.failed
+
+
+def test_orientation_agreement_on_a_step_edge():
+    """A vertical step edge: gradients across it agree, along it and on flat ground do not."""
+    from finepose.fine.evidence import EdgeMap
+
+    image = np.full((120, 160, 3), 40, np.uint8)
+    image[:, 80:] = 200
+    edges = EdgeMap(image)
+    on_edge = np.column_stack([np.full(40, 80), np.arange(40, 80)])
+    flat = np.column_stack([np.full(40, 30), np.arange(40, 80)])
+    across, along = np.tile([1.0, 0.0], (40, 1)), np.tile([0.0, 1.0], (40, 1))
+    assert edges.orientation_agreement(on_edge, across) > 0.99
+    assert edges.orientation_agreement(on_edge, -across) > 0.99  # contrast polarity does not count
+    assert edges.orientation_agreement(on_edge, along) < 0.05
+    assert edges.orientation_agreement(flat, across) == 0.0
+    # Three pixels off the edge (the blurred edge reaches two): counted with the default 1 px
+    # tolerance, not without it.
+    assert edges.orientation_agreement(on_edge + [3, 0], across) > 0.99
+    assert edges.orientation_agreement(on_edge + [3, 0], across, tolerance_px=0) == 0.0
+
+
+def test_appearance_ranks_starts_whose_outlines_tie(renderer, camera):
+    """A box with a painted stripe on its top and its bottom, off-centre the same way: turned 180
+    deg about its long axis its outline is as it was and the stripe seen moves to the other side.
+    The fit score cannot tell the two starts apart; the gradients of the stripe can."""
+    import cv2
+    import trimesh
+
+    from finepose.fine.evidence import EdgeMap
+    from finepose.fine.refine import gradient_agreement
+    from tests.conftest import model_from_trimesh
+
+    mesh = trimesh.creation.box(extents=(100.0, 60.0, 40.0))
+    for _ in range(5):
+        mesh = mesh.subdivide()
+    v = mesh.vertices
+    colors = np.full((len(v), 3), 0.85, np.float32)
+    colors[(np.abs(v[:, 2]) > 19.9) & (v[:, 1] > 5) & (v[:, 1] < 20)] = (0.1, 0.2, 0.6)
+    model = model_from_trimesh(mesh, name="striped box", vertex_colors=colors)
+    truth = _truth(camera, Viewpoint(30, 50, 0, 600))
+    flip = Pose(truth.R @ Rotation.from_rotvec([np.pi, 0, 0]).as_matrix(), truth.t)
+    assert M.adds(flip, truth, model.eval_points()) < 3.0  # the same shape in the same place (sampled points)
+    rng = np.random.default_rng(1)
+    bg = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640, 3)).astype(np.float32), (0, 0), 8).astype(np.uint8)
+    res = renderer.render(camera, [(model, truth)], rgb=True)
+    image = np.where((res.mask > 0)[..., None], res.rgb, bg)
+    edges = EdgeMap(image)
+    assert gradient_agreement(renderer, camera, model, truth, edges) > gradient_agreement(renderer, camera, model, flip, edges) + 0.1
+    for first, other in ((flip, truth), (truth, flip)):
+        est = refine(image, camera, model, first, mask=res.mask > 0, other_starts=[other], features="none", hypotheses=False,
+                     finalists=2, appearance=True)
+        assert est.ok and M.rotation_error_deg(est.pose.R, truth.R) < 2.0

@@ -32,7 +32,12 @@ class PipelineOptions:
         max_refine: at most this many (proposal, object) pairs are refined per image, the
             strongest proposals first (bounds the time per image).
         max_iterations: LM-ICP iterations per refinement.
-        screen_iterations: LM-ICP iterations of each hypothesis before the best is finished.
+        screen_iterations: LM-ICP iterations of each hypothesis before the best are finished.
+        finalists: hypotheses finished per refinement (the best screened ones).
+        appearance: rank the hypotheses by their fit plus the agreement of the rendered model's
+            shading and gradients with the image (``refine(appearance=True)``), not the fit alone
+            (first 30 synthetic LM-O images: AR_MSPD 0.496 -> 0.511, within 6 deg 0.45 -> 0.47;
+            first 16 real ones: 0.112 -> 0.117; 3-8% more time).
         segment_max_side_px: the object is segmented at most this size in the refinement.
         features: fine-alignment correspondence source (see :func:`finepose.fine.refine`).
         refine: False gives the nearest-exemplar baseline: the best hypothesis's pose, unrefined.
@@ -57,6 +62,8 @@ class PipelineOptions:
     max_refine: int = 8
     max_iterations: int = 15
     screen_iterations: int = 8
+    finalists: int = 1
+    appearance: bool = True
     segment_max_side_px: int = 160
     features: str = "none"
     refine: bool = True
@@ -128,7 +135,7 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
                      init_uncertainty=(30.0, 0.3, 0.3), max_iterations=opt.max_iterations,
                      segment_max_side_px=opt.segment_max_side_px,
                      other_starts=[h.pose for h in screened[1:]],
-                     screen_iterations=opt.screen_iterations)
+                     screen_iterations=opt.screen_iterations, finalists=opt.finalists, appearance=opt.appearance)
         if not est.ok:
             continue
         won = screened[est.extra.get("start", 0)] if est.extra.get("start", 0) < len(screened) else screened[0]

@@ -97,11 +97,13 @@ class NearestExemplarEstimator(Estimator):
 @register_estimator
 class PipelineEstimator(NearestExemplarEstimator):
     """Coarse hypotheses from the exemplars, the best ``top_k`` refined together (all as starts of
-    one refinement), the best fit kept. ``top_k`` defaults to 20 in the box tier (real LM-O:
-    AR_MSPD 0.531 / 0.538 / 0.559 / 0.598 with 5 / 6 / 10 / 20 starts, 0.64 -> 1.37 s per object;
-    40 starts screened for 4 iterations instead of 8: 0.608 at 1.59 s:
-    the exemplar ranking is weak, the fit score picks the right start when one is there) and to
-    :class:`~finepose.pipeline.PipelineOptions`' 3 in the full tier (its time per image)."""
+    one refinement), the best kept, the starts ranked by fit and appearance (``appearance``). In the
+    box tier ``top_k`` defaults to 20 with 3 finalists (``finalists``; real LM-O AR_MSPD
+    with the fit alone: 0.531 / 0.538 / 0.559 / 0.598 with 5 / 6 / 10 / 20 starts, 0.64 -> 1.37 s
+    per object, 40 starts screened for 4 iterations instead of 8: 0.608 at 1.59 s — the exemplar
+    ranking is weak, a start near the truth is among 20 for most targets; ranked by appearance
+    too, 20 starts: 0.657 / 0.668 / 0.661 with 1 / 3 / 6 finalists at 1.51 / 1.84 / 2.36 s); in
+    the full tier :class:`~finepose.pipeline.PipelineOptions`' defaults hold (its time per image)."""
 
     name = "pipeline"
     tiers = ("box", "full")
@@ -109,8 +111,11 @@ class PipelineEstimator(NearestExemplarEstimator):
 
     def __init__(self, models, library: str | None = None, views: str = "thesis", top_k: int | None = None, features: str = "none",
                  silhouette_weight: float = 0.0, **kw):
+        given = set(kw)
         super().__init__(models, library=library, views=views, silhouette_weight=silhouette_weight, **kw)
         self.top_k = int(top_k) if top_k is not None else 20
+        opt = self.pipeline_options
+        self.box_finalists = opt.finalists if "finalists" in given else 3
         self.features = features
         self.pipeline_options.features = features
         if top_k is not None:
@@ -128,14 +133,15 @@ class PipelineEstimator(NearestExemplarEstimator):
                                  silhouette_weight=self.silhouette_weight)
         if not hyps:
             return Estimate(target.obj_id, None, failed="no exemplar of this object in the library")
-        # Every hypothesis starts one refinement (each aligned briefly, the best fit finished); the
+        # Every hypothesis starts one refinement (each aligned briefly, the best finished); the
         # box is the object's exact visible box here, so the refinement's box term holds it.
         # The segmentation is refine's own (the CRF with the silhouette as a soft prior): measured
         # on real LM-O, AR_MSPD 0.523 against 0.477 with GrabCut and its wide seed margins (prior
         # widths 0.08 / 0.12 / 0.16 of the object's size: 0.523 / 0.516 / 0.529).
         best = refine(image, camera, target.model, hyps[0].pose, mask=target.mask, box=target.box, features=self.features,
                       init_uncertainty=(30.0, 0.3, 0.3), other_starts=[h.pose for h in hyps[1:]],
-                      screen_iterations=self.pipeline_options.screen_iterations)
+                      screen_iterations=self.pipeline_options.screen_iterations, finalists=self.box_finalists,
+                      appearance=self.pipeline_options.appearance)
         if not best.ok:
             best.time_s = time.perf_counter() - t0
             return best

@@ -317,6 +317,8 @@ class EdgeMap:
         gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
         gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
         self.angle = np.arctan2(gy, gx)  # gradient direction, i.e. the edge normal
+        self.gradient = np.stack([gx, gy], axis=-1)
+        self.magnitude = np.hypot(gx, gy)
         dist, labels = cv2.distanceTransformWithLabels((edges == 0).astype(np.uint8), cv2.DIST_L2, 3,
                                                        labelType=cv2.DIST_LABEL_PIXEL)
         self.dist = dist
@@ -329,6 +331,29 @@ class EdgeMap:
         if not ys.size:
             self.dist[:] = np.inf  # no edge anywhere (the labels then point nowhere)
         self._trees: dict[tuple[int, int, int, int], tuple] = {}
+
+    def orientation_agreement(self, points: np.ndarray, directions: np.ndarray, tolerance_px: int = 1,
+                              min_magnitude: float = 10.0) -> float:
+        """Mean over ``points`` (N, 2; integer pixel coordinates of the image) of the best
+        |cos| between ``directions`` (N, 2; unit gradient directions there, e.g. of a rendering)
+        and this image's gradient within ``tolerance_px`` (the image's gradient counted only where
+        its magnitude is at least ``min_magnitude``; Sobel of the blurred grey image). 0..1: the
+        template similarity of LINE-MOD, without its orientation quantisation."""
+        if len(points) == 0:
+            return 0.0
+        h, w = self.magnitude.shape
+        xs = points[:, 0].astype(int) - int(self.offset[0])
+        ys = points[:, 1].astype(int) - int(self.offset[1])
+        best = np.zeros(len(points))
+        for dy in range(-tolerance_px, tolerance_px + 1):
+            for dx in range(-tolerance_px, tolerance_px + 1):
+                yy, xx = ys + dy, xs + dx
+                inside = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w)
+                yy, xx = np.clip(yy, 0, h - 1), np.clip(xx, 0, w - 1)
+                mag = self.magnitude[yy, xx]
+                cos = np.abs((self.gradient[yy, xx] * directions).sum(axis=1)) / np.maximum(mag, 1e-6)
+                best = np.maximum(best, np.where(inside & (mag >= min_magnitude), cos, 0.0))
+        return float(best.mean())
 
     def points_in(self, x0: int, y0: int, x1: int, y1: int, angle_weight_px: float = 6.0):
         """Edge pixels of a window (image coordinates) as a k-d tree over (x, y, a cos 2n, a sin 2n)

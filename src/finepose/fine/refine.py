@@ -26,6 +26,12 @@ from finepose.render.renderer import Renderer, default_renderer
 SOURCES = ("bhog", "shape-context", "chamfer")
 
 
+# Weights of the appearance terms when ranking starts (``refine(appearance=True)``), against the fit
+# score's 1 (measured on real LM-O, box tier: see :class:`~finepose.coarse.estimator.PipelineEstimator`).
+SHADING_RANK_WEIGHT = 0.25
+GRADIENT_RANK_WEIGHT = 1.0
+
+
 def _window_iou(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarray | None = None) -> float:
     """IoU of a window render's silhouette (top-left pixel ``offset``) with a mask (H, W); the
     silhouette's pixels in ``hidden`` (H, W; where other things are seen) do not count."""
@@ -73,9 +79,33 @@ def shading_agreement(renderer: Renderer, camera: Camera, model: ObjectModel, po
     colour inside an outline, which a silhouette that merely fits some region of the image lacks.
     (Measured on synthetic scenes and natural photographs: right poses 0.4-0.95, false ones mostly
     below 0.2.)"""
+    return _shading(*_colour_render(renderer, camera, model, pose), image)
+
+
+def gradient_agreement(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, edges: EdgeMap) -> float:
+    """How well the image's gradients run the way the rendered model's do (0..1, see
+    :meth:`~finepose.fine.evidence.EdgeMap.orientation_agreement`, 1 px tolerance), over the
+    strongest 40% of the rendering's gradients on and around its silhouette (the outline against
+    the background included): the inner edges of shading and colour that a wrong pose puts in the
+    wrong places, even when its outline fits."""
+    return _gradients(*_colour_render(renderer, camera, model, pose), edges)
+
+
+def appearance_agreement(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, image: np.ndarray,
+                         edges: EdgeMap) -> tuple[float, float]:
+    """(:func:`shading_agreement`, :func:`gradient_agreement`) from one render."""
+    res, offset = _colour_render(renderer, camera, model, pose)
+    return _shading(res, offset, image), _gradients(res, offset, edges)
+
+
+def _colour_render(renderer, camera, model, pose):
+    return renderer.render_window(camera, model, pose, margin_px=4, rgb=True)
+
+
+def _shading(res, offset: tuple[int, int], image: np.ndarray) -> float:
     import cv2
 
-    res, (x0, y0) = renderer.render_window(camera, model, pose, margin_px=1, rgb=True)
+    x0, y0 = offset
     H, W = image.shape[:2]
     h, w = res.mask.shape
     ix0, iy0, ix1, iy1 = max(x0, 0), max(y0, 0), min(x0 + w, W), min(y0 + h, H)
@@ -92,6 +122,26 @@ def shading_agreement(renderer: Renderer, camera: Camera, model: ObjectModel, po
     b -= b.mean()
     den = np.sqrt((a * a).sum() * (b * b).sum())
     return float((a * b).sum() / den) if den > 0 else 0.0
+
+
+def _gradients(res, offset: tuple[int, int], edges: EdgeMap) -> float:
+    import cv2
+
+    x0, y0 = offset
+    sil = res.mask > 0
+    if sil.sum() < 20:
+        return 0.0
+    gray = cv2.GaussianBlur(cv2.cvtColor(res.rgb, cv2.COLOR_RGB2GRAY), (0, 0), 1.0)
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+    mag = np.hypot(gx, gy)
+    near = cv2.dilate(sil.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    sel = near & (mag > np.percentile(mag[near], 60))
+    ys, xs = np.nonzero(sel)
+    if len(xs) < 10:
+        return 0.0
+    directions = np.column_stack([gx[ys, xs], gy[ys, xs]]) / mag[ys, xs, None]
+    return edges.orientation_agreement(np.column_stack([xs + x0, ys + y0]), directions)
 
 
 def feature_anchors(
@@ -161,6 +211,8 @@ def refine(
     other_starts: Sequence[Pose] = (),
     screen_iterations: int = 8,
     hypothesis_score: float = 0.8,
+    finalists: int = 1,
+    appearance: bool = False,
     init_joints: Mapping[str, float] | None = None,
     articulate: bool = True,
 ) -> Estimate:
@@ -188,6 +240,15 @@ def refine(
         other_starts: more starting poses as plausible as ``init_pose`` (e.g. from exemplars):
             all are aligned for ``screen_iterations`` LM-ICP iterations and the best is finished
             (its index, ``init_pose`` being 0, is ``extra["start"]``).
+        finalists: of several starts, this many of the best screened are finished and the
+            best of them kept.
+        appearance: rank starts (screened and finished) by the fit score plus the agreement of
+            the model rendered at them with the image inside and around the outline —
+            ``SHADING_RANK_WEIGHT`` x :func:`shading_agreement` + ``GRADIENT_RANK_WEIGHT`` x
+            :func:`gradient_agreement` — instead of the fit alone: an outline can fit equally
+            well turned half round, its shading and inner edges cannot (real LM-O, box tier, 20
+            coarse starts: AR_MSPD 0.598 -> 0.668 with 3 finalists). Costs one colour render per
+            start. The reported ``score`` stays the fit score.
         hypothesis_score: the hypotheses are tried only when the fit from the given start(s)
             scores below this (1: always), screened and finished the same way. (Synthetic LM-O
             scenes, oracle masks: 0.8 tries them for 30% of the objects and keeps their gain.)
@@ -299,35 +360,46 @@ def refine(
             fit = lm_icp(renderer, camera, model, start, dense, anchors=anchors, max_iterations=iterations, **icp)
             return _fit(renderer, camera, model, fit.pose, ev, edges, n_points), fit, counts
 
+        def ranked(scored, pose: Pose) -> float:
+            if not appearance:
+                return scored[0]
+            shade, grad = appearance_agreement(renderer, camera, model, pose, image, edges)
+            return scored[0] + SHADING_RANK_WEIGHT * shade + GRADIENT_RANK_WEIGHT * grad
+
         def screen_and_finish(cands: list[tuple[int, Pose]], anchored: bool):
-            """Each start aligned briefly, the best fit finished: (fit, result, start index) or None."""
+            """Each start aligned briefly, the best ``finalists`` finished, the best of those:
+            (fit, result, start index, rank) or None."""
             nonlocal total_iters
             screened = []
             for k, start in cands:
                 r = attempt(start, screen_iterations, anchored)
                 if r is not None:
                     total_iters += r[1].iterations
-                    screened.append((r[0], r[1], k))
+                    screened.append((ranked(r[0], r[1].pose), r[1], k))
                     if k == 0 and rnd == 0:
                         info["matches"] = r[2]
             if not screened:
                 return None
-            _, fit, k = max(screened, key=lambda x: x[0][0])
-            fit = lm_icp(renderer, camera, model, fit.pose, dense, max_iterations=max_iterations, **icp)
-            total_iters += fit.iterations
-            return _fit(renderer, camera, model, fit.pose, ev, edges, n_points), fit, k
+            screened.sort(key=lambda x: -x[0])
+            done = []
+            for _, fit, k in screened[:max(1, finalists)]:
+                fit = lm_icp(renderer, camera, model, fit.pose, dense, max_iterations=max_iterations, **icp)
+                total_iters += fit.iterations
+                scored = _fit(renderer, camera, model, fit.pose, ev, edges, n_points)
+                done.append((scored, fit, k, ranked(scored, fit.pose)))
+            return max(done, key=lambda x: x[3])
 
         # The given starts (equally plausible) are screened together, or a single one runs to the
         # end; its turned variants only when that fit scores below ``hypothesis_score`` (screened
         # by contour ICP alone: anchors per start cost ~0.1 s and changed nothing measurable).
-        results: list[tuple[tuple, IcpResult, int]] = []
+        results: list[tuple[tuple, IcpResult, int, float]] = []
         if len(primary) == 1:
             first = attempt(primary[0], max_iterations)
             if first is not None:
                 total_iters += first[1].iterations
                 if rnd == 0:
                     info["matches"] = first[2]
-                first = (first[0], first[1], 0)
+                first = (first[0], first[1], 0, ranked(first[0], first[1].pose))
         else:
             first = screen_and_finish(list(enumerate(primary)), anchored=True)
         if first is not None:
@@ -338,7 +410,7 @@ def refine(
                 results.append(more)
         if not results:
             return failed("the model contour could not be matched to the image (it projects outside the view)")
-        scored, fit, k_best = max(results, key=lambda x: x[0][0])
+        scored, fit, k_best, _ = max(results, key=lambda x: x[3])
         if rnd == 0:
             info["start"] = k_best
         score = scored[0]
