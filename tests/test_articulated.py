@@ -104,6 +104,14 @@ def test_articulated_refinement_recovers_pose_and_joint(objects, renderer, camer
 
     rigid = refine_articulated(res.rgb, camera, m, init, {"pivot": 0.45 - np.radians(20)}, mask=res.mask > 0, joints=False)
     assert rigid.extra["joints"]["pivot"] == pytest.approx(0.45 - np.radians(20)) and rigid.score < est.score
+    # The joint trust region: one round (no restarts, no second segmentation) moves the pivot
+    # towards the truth by at most joint_step_deg; without it, further.
+    one = dict(mask=res.mask > 0, rounds=1, restart_below=0.0, segment_rounds=1)
+    q_start = 0.45 - np.radians(20)
+    step = refine_articulated(res.rgb, camera, m, truth, {"pivot": q_start}, joint_step_deg=0.5, **one)
+    assert 0.1 < np.degrees(step.extra["joints"]["pivot"] - q_start) <= 0.5 + 1e-6
+    free = refine_articulated(res.rgb, camera, m, truth, {"pivot": q_start}, joint_step_deg=None, **one)
+    assert np.degrees(free.extra["joints"]["pivot"] - q_start) > 1.0
     bad = refine(res.rgb, camera, m, Pose(np.eye(3), np.array([0.0, 0.0, -100.0])), mask=res.mask > 0)
     assert not bad.ok and "behind the camera" in bad.failed
 
