@@ -278,9 +278,6 @@ def segment_object(
     return _largest_component(full, prefer=seed.sil)
 
 
-OCCLUDER_RADIUS_PX = 2.5
-
-
 def gather_evidence(mask: np.ndarray, box: tuple[float, float, float, float] | None, n_points: int,
                     occluders: np.ndarray | None = None) -> Evidence:
     """Dense and sampled contours of a visible mask; stretches on the image border, along the
@@ -295,10 +292,17 @@ def gather_evidence(mask: np.ndarray, box: tuple[float, float, float, float] | N
     sampled = mask_contour(mask, n_points, box=box, border_px=0.6)
     hidden = None
     if occluders is not None:
-        hidden = hidden_region(occluders, mask, OCCLUDER_RADIUS_PX)  # once for both contours
+        hidden = hidden_region(occluders, mask)  # once for both contours
         dense.occluded |= pixel_values(hidden, dense.points)
         sampled.occluded |= pixel_values(hidden, sampled.points)
     return Evidence(mask=mask, dense=dense, sampled=sampled, box=box, hidden=hidden)
+
+
+def sobel_xy(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """3x3 Sobel derivatives (x, y) of a grey image as float32 (H, W) each."""
+    import cv2
+
+    return cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
 
 
 class EdgeMap:
@@ -314,8 +318,7 @@ class EdgeMap:
         self.offset = np.array([x0, y0])
         gray = cv2.GaussianBlur(np.ascontiguousarray(gray[y0:y1, x0:x1]), (0, 0), 1.0)
         edges = cv2.Canny(gray, low, high, L2gradient=True)
-        gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
-        gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+        gx, gy = sobel_xy(gray)
         self.angle = np.arctan2(gy, gx)  # gradient direction, i.e. the edge normal
         self.gradient = np.stack([gx, gy], axis=-1)
         self.magnitude = np.hypot(gx, gy)

@@ -13,7 +13,7 @@ from finepose.estimate import Estimate
 from finepose.evaluate.metrics import contour_re_rmse
 from finepose.fine.ensemble import FEATURES, ensemble_matches, prosac_inliers, source_matches
 from finepose.fine.evidence import (
-    SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, gather_evidence, segment_object,
+    SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, gather_evidence, segment_object, sobel_xy,
 )
 from finepose.fine.features import Matches
 from finepose.fine.lm_icp import ImageEvidence, IcpResult, lm_icp
@@ -131,9 +131,8 @@ def _gradients(res, offset: tuple[int, int], edges: EdgeMap) -> float:
     sil = res.mask > 0
     if sil.sum() < 20:
         return 0.0
-    gray = cv2.GaussianBlur(cv2.cvtColor(res.rgb, cv2.COLOR_RGB2GRAY), (0, 0), 1.0)
-    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+    # Blurred as the image's are (EdgeMap), so that both sides' gradients compare.
+    gx, gy = sobel_xy(cv2.GaussianBlur(cv2.cvtColor(res.rgb, cv2.COLOR_RGB2GRAY), (0, 0), 1.0))
     mag = np.hypot(gx, gy)
     near = cv2.dilate(sil.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     sel = near & (mag > np.percentile(mag[near], 60))
@@ -392,14 +391,14 @@ def refine(
         # The given starts (equally plausible) are screened together, or a single one runs to the
         # end; its turned variants only when that fit scores below ``hypothesis_score`` (screened
         # by contour ICP alone: anchors per start cost ~0.1 s and changed nothing measurable).
-        results: list[tuple[tuple, IcpResult, int, float]] = []
+        results: list[tuple[tuple, IcpResult, int, float | None]] = []
         if len(primary) == 1:
             first = attempt(primary[0], max_iterations)
             if first is not None:
                 total_iters += first[1].iterations
                 if rnd == 0:
                     info["matches"] = first[2]
-                first = (first[0], first[1], 0, ranked(first[0], first[1].pose))
+                first = (first[0], first[1], 0, None)  # ranked only if something is compared with it
         else:
             first = screen_and_finish(list(enumerate(primary)), anchored=True)
         if first is not None:
@@ -410,7 +409,11 @@ def refine(
                 results.append(more)
         if not results:
             return failed("the model contour could not be matched to the image (it projects outside the view)")
-        scored, fit, k_best, _ = max(results, key=lambda x: x[3])
+        if len(results) == 1:
+            scored, fit, k_best, _ = results[0]
+        else:
+            ranks = [r[3] if r[3] is not None else ranked(r[0], r[1].pose) for r in results]
+            scored, fit, k_best, _ = results[int(np.argmax(ranks))]
         if rnd == 0:
             info["start"] = k_best
         score = scored[0]

@@ -95,13 +95,17 @@ def _oriented(boundary: np.ndarray) -> np.ndarray:
     return boundary
 
 
+# How far (px) from something seen in front of it an object's outline counts as hidden.
+OCCLUDER_RADIUS_PX = 2.5
+
+
 def mask_contour(
     mask: np.ndarray,
     n_points: int = 200,
     occluders: np.ndarray | None = None,
     box: tuple[float, float, float, float] | None = None,
     border_px: float = 1.5,
-    occluder_radius_px: float = 2.5,
+    occluder_radius_px: float = OCCLUDER_RADIUS_PX,
 ) -> Contour:
     """Image-side contour: the outer boundary of the largest region of ``mask`` (H, W).
 
@@ -113,7 +117,6 @@ def mask_contour(
         box: ``(x, y, w, h)`` region the mask was cut to; points within ``border_px`` of its border
             are flagged occluded (the object may continue past it). The image border always counts.
     """
-
     mask = np.asarray(mask, dtype=bool)
     if mask.ndim != 2:
         raise FineposeError(f"mask must be 2-D (H, W), got shape {mask.shape}")
@@ -140,7 +143,7 @@ def pixel_values(grid: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return out
 
 
-def hidden_region(occluders: np.ndarray, mask: np.ndarray, radius_px: float = 2.5) -> np.ndarray:
+def hidden_region(occluders: np.ndarray, mask: np.ndarray, radius_px: float = OCCLUDER_RADIUS_PX) -> np.ndarray:
     """(H, W) bool: where an object may lie hidden under other things seen in the image
     (``occluders``, e.g. the other objects' visible masks) — those pixels outside the object's
     ``mask``, grown by ``radius_px``; its outline there is flagged occluded (:func:`mask_contour`)."""
