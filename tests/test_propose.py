@@ -5,7 +5,7 @@ from finepose import FineposeError
 from conftest import noise_background
 from finepose.geometry import Camera
 from finepose.propose import mask_box, mask_iou, propose_regions, slic_superpixels
-from finepose.propose.classical import candidate_windows, grabcut_region, object_sides_px
+from finepose.propose.classical import candidate_windows, colour_regions, grabcut_region, object_sides_px
 
 
 def test_slic_superpixels_cover_the_image():
@@ -19,6 +19,28 @@ def test_slic_superpixels_cover_the_image():
     inner = np.unique(sp.labels[135:165, 340:380])
     assert np.all(sp.lab_mean[inner, 1] > 170) and np.all(sp.lab_std[inner] < 3)
     assert sp.features.shape == (len(sp), 8)
+
+
+def test_colour_regions_split_touching_plain_objects():
+    # Two discs that touch: a red one shaded from bright to dark (as a lit curved surface is) and
+    # a blue one, on a dark background. The red one stays one region despite its shading; the
+    # blue one is a region of its own.
+    H, W = 240, 320
+    yy, xx = np.mgrid[0:H, 0:W]
+    img = np.full((H, W, 3), 15, np.uint8)
+    red = np.hypot(xx - 110, yy - 120) < 60
+    blue = np.hypot(xx - 215, yy - 120) < 46
+    shade = np.clip(1.1 - (xx - 50) / 150.0, 0.3, 1.0)[..., None]
+    img[red] = (shade * np.array([230.0, 60.0, 40.0]))[red].astype(np.uint8)
+    img[blue] = (40, 70, 220)
+    sp = slic_superpixels(img, region_px=10)
+    inside = np.bincount(sp.labels[red | blue], minlength=len(sp)) / sp.area_px
+    regions = colour_regions(sp, inside - 0.5, min_area_px=100)
+    assert len(regions) == 2
+    masks = [np.isin(sp.labels, idx) for idx in regions]
+    assert mask_iou(masks[0], red) > 0.85 and mask_iou(masks[1], blue) > 0.85  # largest first
+    # Without evidence there are no regions.
+    assert colour_regions(sp, np.full(len(sp), -1.0)) == []
 
 
 def test_candidate_windows_find_a_square_region():

@@ -26,7 +26,10 @@ class PipelineOptions:
 
     Attributes:
         per_object: proposals per library object (windows of its colour evidence).
-        candidates: candidate objects tried per proposal.
+        candidates: candidate objects tried per proposal (the best by their coarse hypotheses).
+            One: the refinements are better spent on more proposals than on a second candidate
+            (full tier, against 2: real LM-O first 16 images AR_MSPD 0.117 -> 0.130, synthetic
+            YCB first 30 images 0.090 -> 0.140, synthetic LM-O first 30 0.511 -> 0.507).
         top_k: coarse hypotheses (exemplar, roll) per (proposal, object), ordered by the IoU of
             their rendered silhouette with the proposal's mask, all starts of its refinement.
         max_refine: at most this many (proposal, object) pairs are refined per image, the
@@ -57,7 +60,7 @@ class PipelineOptions:
     """
 
     per_object: int = 3
-    candidates: int = 2
+    candidates: int = 1
     top_k: int = 3
     max_refine: int = 8
     max_iterations: int = 15

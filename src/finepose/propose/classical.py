@@ -135,6 +135,46 @@ def object_sides_px(camera: Camera, diameter_mm: float, depth_range_mm: tuple[fl
     return sorted({int(round(s)) for s in np.geomspace(lo, hi, n_scales)})
 
 
+def superpixel_adjacency(labels: np.ndarray) -> np.ndarray:
+    """Pairs (m, 2) of superpixel labels that touch (4-neighbourhood), each once, smaller first."""
+    pairs = np.concatenate([
+        np.stack([labels[:, :-1].ravel(), labels[:, 1:].ravel()], 1),
+        np.stack([labels[:-1, :].ravel(), labels[1:, :].ravel()], 1),
+    ])
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    return np.unique(np.sort(pairs, axis=1), axis=0)
+
+
+def colour_regions(sp: Superpixels, evidence: np.ndarray, max_chromaticity_dist: float = 0.03,
+                   min_area_px: int = 150, min_superpixels: int = 3) -> list[np.ndarray]:
+    """Connected regions of one plain colour among the superpixels with positive ``evidence`` (n,):
+    neighbours join when their mean chromaticities (r, g) / (r + g + b) differ by less than
+    ``max_chromaticity_dist``, so that shading (which scales r, g and b together) keeps a curved
+    surface in one region and two touching objects of different colours fall apart. Returns the
+    superpixel indices of each region of ``min_area_px`` and ``min_superpixels`` or more (a single
+    superpixel is a speck, or a mixture where two colours meet), largest first."""
+    import cv2
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(sp)
+    rgb = cv2.cvtColor(np.clip(sp.lab_mean, 0, 255).astype(np.uint8)[None], cv2.COLOR_LAB2RGB)[0].astype(np.float64)
+    chroma = rgb[:, :2] / (rgb.sum(axis=1, keepdims=True) + 30.0)  # the offset damps dark, noisy hues
+    pairs = superpixel_adjacency(sp.labels)
+    fg = evidence > 0
+    keep = fg[pairs[:, 0]] & fg[pairs[:, 1]] & (np.linalg.norm(chroma[pairs[:, 0]] - chroma[pairs[:, 1]], axis=1) < max_chromaticity_dist)
+    e = pairs[keep]
+    graph = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    out = []
+    for c in np.unique(comp[fg]):
+        idx = np.flatnonzero((comp == c) & fg)
+        if len(idx) >= min_superpixels and sp.area_px[idx].sum() >= min_area_px:
+            out.append(idx)
+    out.sort(key=lambda idx: -sp.area_px[idx].sum())
+    return out
+
+
 def _box_sums(integral: np.ndarray, x0, y0, x1, y1) -> np.ndarray:
     return integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
 
@@ -281,8 +321,13 @@ def propose_regions(
     IoU with the true visible mask > 0.85 for 61% of objects on synthetic scenes and 11% on LM-O
     with the re-cut, 36% / 1% with the superpixel mask alone; GrabCut seeded by the window's
     colour evidence alone: 61% / 10%, but with many empty cuts on LM-O, mean IoU 0.17 against
-    0.41.) Proposals of different objects covering the same pixels (mask IoU >= ``merge_iou``) are
-    merged into one with all of them as candidates. Returns proposals best first; every
+    0.41.) Objects without colours share one evidence map, so a proposal of theirs has every one
+    of them whose size range holds it as a candidate; their touching neighbours make one blob in
+    that map, so its regions of one colour (:func:`colour_regions`) are proposals too, and a window
+    holding two or more of them is dropped (measured on 30 synthetic images of the plain-coloured
+    YCB meshes: a proposal among the 4 best of an image covers 47% of the objects instead of 31%,
+    identification 0.07 -> 0.19). Proposals of different objects covering the same pixels (mask
+    IoU >= ``merge_iou``) are merged into one with all of them as candidates. Returns proposals best first; every
     candidate list is sorted by the mean log-likelihood ratio inside the mask.
     """
     camera.check_image(image, "image")
@@ -305,29 +350,69 @@ def propose_regions(
         spread = np.median(np.abs(nll - np.median(nll))) + 1e-6
         generic = np.clip((nll - np.median(nll)) / spread - 2.0, -LLR_CLIP, LLR_CLIP)
         maps.update({o: generic for o in plain})
+    sides = {o: object_sides_px(camera, float(diameters_mm[o]), depth_range_mm, n_scales=7) for o in ids}
+
+    def plain_fitting(box) -> list[int]:
+        # The shared map tells the plain objects apart by size alone: each whose projected size
+        # range (down to a third of it: occlusion) holds the region is a candidate.
+        side = max(box[2], box[3])
+        return [o for o in plain if min(sides[o]) / 3.0 <= side <= 1.15 * max(sides[o])]
+
+    raw: list[Proposal] = []
+    regions: list[np.ndarray] = []
+    if plain:
+        # Plain-coloured objects that touch make one blob in the shared map: its regions of one
+        # colour (see colour_regions) are proposals of their own, scored like a window (evidence
+        # inside over the side).
+        q_sp = np.tanh(generic / 2.0)
+        found = colour_regions(sp, generic, min_area_px=min_area_px)
+        region_scores = [float((q_sp[idx] * sp.area_px[idx]).sum() / np.sqrt(sp.area_px[idx].sum())) for idx in found]
+        for k in np.argsort(region_scores)[::-1][: per_object * len(plain)]:
+            idx = found[k]
+            member = np.zeros(len(sp), bool)
+            member[idx] = True
+            mask = member[sp.labels]
+            box = mask_box(mask)
+            objs = plain_fitting(box)
+            if objs:
+                regions.append(idx)
+                raw.append(Proposal(mask, box, region_scores[k], [(o, float(generic[idx].mean())) for o in objs]))
+
+    def spans_regions(mask: np.ndarray) -> int:
+        # How many colour regions a window's mask mostly holds, each a fair share of it.
+        inside = np.bincount(sp.labels[mask], minlength=len(sp))
+        return sum(inside[idx].sum() >= 0.5 * sp.area_px[idx].sum() and inside[idx].sum() >= 0.15 * mask.sum()
+                   for idx in regions)
+
     painted: dict[int, np.ndarray] = {}
     cut: dict[tuple, np.ndarray] = {}  # (evidence map, window) -> mask: objects sharing a map share windows
-    raw: list[Proposal] = []
+    blob: dict[tuple, bool] = {}
     for o in colored + plain:
         key = id(maps[o])
         if key not in painted:
             painted[key] = sp.paint(maps[o])
         llr_map = painted[key]
-        sides = object_sides_px(camera, float(diameters_mm[o]), depth_range_mm, n_scales=7)
-        for box, score in candidate_windows(llr_map, sides, top_n=per_object):
+        for box, score in candidate_windows(llr_map, sides[o], top_n=per_object):
             if (key, box) not in cut:
                 cut[key, box] = _window_mask(image, llr_map, box, min_area_px, grabcut)
             mask = cut[key, box]
             if mask.sum() < min_area_px:
                 continue
-            raw.append(Proposal(mask, mask_box(mask), score, [(o, float(llr_map[mask].mean()))]))
+            if o in plain:
+                # A window over several touching plain objects: their colour regions stand for it.
+                if (key, box) not in blob:
+                    blob[key, box] = spans_regions(mask) >= 2
+                if blob[key, box]:
+                    continue
+            mbox = mask_box(mask)
+            objs = [o] + [q for q in plain_fitting(mbox) if q != o] if o in plain else [o]
+            raw.append(Proposal(mask, mbox, score, [(q, float(llr_map[mask].mean())) for q in objs]))
     raw.sort(key=lambda p: -p.score)
     merged: list[Proposal] = []
     for p in raw:
         for q in merged:
             if box_iou(p.box, q.box) > 0 and mask_iou(p.mask, q.mask) >= merge_iou:
-                if p.obj_ids[0] not in q.obj_ids:
-                    q.candidates.append(p.candidates[0])
+                q.candidates += [c for c in p.candidates if c[0] not in q.obj_ids]
                 break
         else:
             merged.append(p)
