@@ -1,0 +1,111 @@
+"""Which misses of an articulated ``finepose eval`` run the image cannot tell from the truth.
+
+A target misses when its rotation error is 5 deg or more, a joint is 3 deg (or mm) or more off, or
+MSPD is 5 px or more. Some misses put the object on the very same pixels as the truth: a flat
+object tilted while seen face-on, a chain of alike links read from its other end or turned over.
+For every target this measures the *projected surface distance*: the object's surface sampled
+densely (area-weighted, the same samples for both) at the estimated and at the true pose and joint
+values, projected, and the 95th percentile of the nearest-neighbour distances (px) between the two
+point sets both ways (an image-space ADD-S that an end or a link moved by a few pixels does not
+average away). Misses below ``--same-px`` (default 1.5 px: what a 3 px shift along a 340 mm ruler
+at 800 mm gives; the ruler turned over gives 1.1 px) are counted as
+explaining the image as well as the truth does.
+
+Usage: .venv/bin/python benchmarks/articulated_ambiguity.py EVAL_OUT_DIR [--same-px 1.5] [--samples 4000]
+Prints a markdown table per object and writes ``ambiguity.json`` into EVAL_OUT_DIR.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from finepose.data.bop import BopDataset
+from finepose.evaluate.metrics import project_points
+from finepose.models.articulated import ArticulatedModel
+
+
+def surface_samples(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` area-weighted surface samples of a mesh as (face index (n,), barycentric (n, 3)), so
+    that the same samples can be placed on the mesh in another configuration."""
+    rng = np.random.default_rng(seed)
+    tri = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    face = rng.choice(len(faces), n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    return face, np.column_stack([1 - u - v, u, v])
+
+
+def projected_surface_distance(model: ArticulatedModel, K: np.ndarray, est: tuple, gt: tuple, n: int = 4000) -> float:
+    """95th percentile (px) of the nearest-neighbour distances, both ways, between the object's
+    projected surface samples at ``est`` and at ``gt`` = (R (3, 3), t (3,) mm, joints): an
+    image-space ADD-S that a part of the object moved by a few pixels does not average away."""
+    pts = []
+    face = bary = None
+    for R, t, q in (est, gt):
+        posed = model.posed(q)
+        V, F = np.asarray(posed.vertices, np.float64), np.asarray(posed.faces)
+        if face is None:
+            face, bary = surface_samples(V, F, n)
+        P = np.einsum("nk,nkc->nc", bary, V[F[face]])
+        pts.append(project_points(P @ np.asarray(R).T + np.asarray(t), K))
+    d1 = cKDTree(pts[1]).query(pts[0])[0]
+    d2 = cKDTree(pts[0]).query(pts[1])[0]
+    return float(np.percentile(np.concatenate([d1, d2]), 95))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--same-px", type=float, default=1.5)
+    ap.add_argument("--samples", type=int, default=4000)
+    a = ap.parse_args()
+    summary = json.loads((a.run / "summary.json").read_text())
+    ds = BopDataset(summary["dataset"], summary.get("split", "test"))
+    models = ds.load_models()
+    with (a.run / "per_target.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    num = (lambda r, k: float(r[k]) if r[k] not in ("", None) else np.inf)
+    cams: dict = {}
+    per: dict[str, dict[str, int]] = {}
+    for r in rows:
+        m = models[int(r["obj_id"])]
+        if not isinstance(m, ArticulatedModel):
+            continue
+        c = per.setdefault(r["obj_id"], {"targets": 0, "success": 0, "same_image": 0})
+        c["targets"] += 1
+        if num(r, "rot_err_sym_deg") < 5 and num(r, "joint_err_max") < 3 and num(r, "mspd_px") < 5:
+            c["success"] += 1
+            continue
+        if not r["est_R"]:
+            continue
+        key = (int(r["scene_id"]), int(r["im_id"]))
+        if key not in cams:
+            cams[key] = ds.image(*key).camera.K
+        split = (lambda s: [float(x) for x in s.split()])
+        est = (np.reshape(split(r["est_R"]), (3, 3)), split(r["est_t"]), json.loads(r["est_joints"]))
+        gt = (np.reshape(split(r["gt_R"]), (3, 3)), split(r["gt_t"]), json.loads(r["gt_joints"]))
+        if projected_surface_distance(m, cams[key], est, gt, a.samples) < a.same_px:
+            c["same_image"] += 1
+    print(f"| object | targets | success | misses | misses on the same pixels (< {a.same_px:g} px) | success or same pixels |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    tot = {"targets": 0, "success": 0, "same_image": 0}
+    for o, c in sorted(per.items()):
+        for k in tot:
+            tot[k] += c[k]
+    for name, c in [*((f"{o} {models[int(o)].name}", c) for o, c in sorted(per.items())), ("all", tot)]:
+        miss = c["targets"] - c["success"]
+        print(f"| {name} | {c['targets']} | {c['success'] / max(c['targets'], 1):.3f} | {miss} | {c['same_image']} | "
+              f"{(c['success'] + c['same_image']) / max(c['targets'], 1):.3f} |")
+    (a.run / "ambiguity.json").write_text(json.dumps({"same_px": a.same_px, "per_object": per, "all": tot}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
