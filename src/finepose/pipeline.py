@@ -44,11 +44,12 @@ class PipelineOptions:
         silhouette_weight, iou_weight: weights of the proposal mask's silhouette cues against the
             grey appearance in the coarse hypotheses (see
             :func:`~finepose.coarse.identify.coarse_hypotheses`), which also rank a proposal's
-            candidate objects. In the full tier the mask's shape counts for more than in the box
-            tier (1 and 3 here, against coarse_hypotheses' 0 and 1.5; first 30 synthetic YCB
-            images: AR_MSPD 0.140 -> 0.148, identification 0.25 -> 0.27; first 30 synthetic LM-O:
-            0.507 -> 0.509, identification 0.69 -> 0.71, coarse within 20 deg 0.37 -> 0.44;
-            first 16 real LM-O: 0.130 either way, recall 0.227 -> 0.235).
+            candidate objects. Tried in the full tier, 1 and 3 (the mask's shape counting for
+            more): first 30 synthetic YCB images AR_MSPD 0.140 -> 0.148 and synthetic LM-O coarse
+            within 20 deg 0.37 -> 0.44, but over all 100 synthetic LM-O images 0.534 -> 0.523
+            (coarse within 20 deg 0.377 -> 0.380), all 100 synthetic YCB 0.177 -> 0.178, real
+            LM-O 0.116 -> 0.114 and with CNN
+            proposals 0.155 -> 0.139: not kept.
         segment_max_side_px: the object is segmented at most this size in the refinement.
         features: fine-alignment correspondence source (see :func:`finepose.fine.refine`).
         refine: False gives the nearest-exemplar baseline: the best hypothesis's pose, unrefined.
@@ -75,8 +76,8 @@ class PipelineOptions:
     screen_iterations: int = 8
     finalists: int = 1
     appearance: bool = True
-    silhouette_weight: float = 1.0
-    iou_weight: float = 3.0
+    silhouette_weight: float = 0.0
+    iou_weight: float = 1.5
     segment_max_side_px: int = 160
     features: str = "none"
     refine: bool = True
