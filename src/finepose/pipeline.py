@@ -48,8 +48,7 @@ class PipelineOptions:
             more): first 30 synthetic YCB images AR_MSPD 0.140 -> 0.148 and synthetic LM-O coarse
             within 20 deg 0.37 -> 0.44, but over all 100 synthetic LM-O images 0.534 -> 0.523
             (coarse within 20 deg 0.377 -> 0.380), all 100 synthetic YCB 0.177 -> 0.178, real
-            LM-O 0.116 -> 0.114 and with CNN
-            proposals 0.155 -> 0.139: not kept.
+            LM-O 0.116 -> 0.114 and with CNN proposals 0.155 -> 0.139: not kept.
         segment_max_side_px: the object is segmented at most this size in the refinement.
         features: fine-alignment correspondence source (see :func:`finepose.fine.refine`).
         refine: False gives the nearest-exemplar baseline: the best hypothesis's pose, unrefined.
