@@ -3,7 +3,7 @@ import pytest
 
 from finepose import FineposeError
 from conftest import noise_background
-from finepose.geometry import Camera
+from finepose.geometry import Camera, Pose
 from finepose.propose import mask_box, mask_iou, propose_regions, slic_superpixels
 from finepose.propose.classical import candidate_windows, colour_regions, grabcut_region, object_sides_px
 
@@ -83,6 +83,39 @@ def test_proposals_on_a_rendered_scene(scene, duck_ape_library, lmo_models):
     assert [p.box for p in again] == [p.box for p in props]
     with pytest.raises(FineposeError, match="diameter"):
         propose_regions(image, cam, duck_ape_library, {1: 100.0})
+
+
+@pytest.fixture(scope="module")
+def plain_scene(box_model, cylinder_model, renderer):
+    """A box and a cylinder without colours of their own, the cylinder partly behind the box,
+    painted two plain colours (as ``finepose synth`` paints colourless meshes) over a dark, mildly
+    noisy floor; and a library of the two."""
+    from finepose.coarse import build_library
+
+    cam = Camera.from_intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480)
+    poses = [Pose.from_rotvec([0.5, 0.4, 0.1], [-45.0, 0.0, 600.0]), Pose.from_rotvec([1.2, 0.0, 0.0], [15.0, 5.0, 620.0])]
+    res = renderer.render(cam, [(box_model, poses[0]), (cylinder_model, poses[1])], rgb=True,
+                          colors=[(0.85, 0.3, 0.15), (0.2, 0.45, 0.85)])
+    rng = np.random.default_rng(3)
+    image = np.clip(rng.normal(30.0, 6.0, (480, 640, 3)), 0, 255).astype(np.uint8)
+    image[res.mask > 0] = res.rgb[res.mask > 0]
+    masks = {1: res.mask == 1, 2: res.mask == 2}
+    library = build_library({1: box_model, 2: cylinder_model}, renderer, views="ico2")
+    return image, cam, masks, library
+
+
+def test_plain_objects_that_touch_get_a_proposal_each(plain_scene, box_model, cylinder_model):
+    import cv2
+
+    image, cam, masks, library = plain_scene
+    assert not library.colors  # both plain: one shared evidence map
+    near = [cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0 for m in masks.values()]
+    assert (near[0] & near[1]).any()  # they touch: one blob in the shared evidence map
+    props = propose_regions(image, cam, library, {1: box_model.diameter_mm, 2: cylinder_model.diameter_mm})
+    for k, m in masks.items():
+        best = max(props, key=lambda p: mask_iou(p.mask, m))
+        assert mask_iou(best.mask, m) > 0.8, k  # without colour_regions the cylinder's best is 0.34
+        assert set(best.obj_ids) == {1, 2}  # shape, not this evidence, tells plain objects apart
 
 
 def test_grabcut_region_cuts_the_object(scene):
