@@ -325,10 +325,11 @@ def propose_regions(
     of them whose size range holds it as a candidate; their touching neighbours make one blob in
     that map, so its regions of one colour (:func:`colour_regions`) are proposals too, and a window
     holding two or more of them is dropped (measured on 30 synthetic images of the plain-coloured
-    YCB meshes: a proposal among the 4 best of an image covers 47% of the objects instead of 31%,
-    identification 0.07 -> 0.19). Proposals of different objects covering the same pixels (mask
-    IoU >= ``merge_iou``) are merged into one with all of them as candidates. Returns proposals best first; every
-    candidate list is sorted by the mean log-likelihood ratio inside the mask.
+    YCB meshes: a proposal among the 4 best of an image covers 47% of the objects instead of 31%;
+    full-tier identification 0.07 -> 0.19 with two candidates per proposal). Proposals of
+    different objects covering the same pixels (mask IoU >= ``merge_iou``) are merged into one
+    with all of them as candidates. Returns proposals best first; every candidate list is sorted
+    by the mean log-likelihood ratio inside the mask.
     """
     camera.check_image(image, "image")
     ids = [int(o) for o in (obj_ids if obj_ids is not None else library.object_ids)]
