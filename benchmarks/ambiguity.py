@@ -1,8 +1,9 @@
-"""Which misses of an articulated ``finepose eval`` run the image cannot tell from the truth.
+"""Which misses of a refine-tier ``finepose eval`` run the image cannot tell from the truth.
 
-A target misses when its rotation error is 5 deg or more, a joint is 3 deg (or mm) or more off, or
-MSPD is 5 px or more. Some misses put the object on the very same pixels as the truth: a flat
-object tilted while seen face-on, a chain of alike links read from its other end or turned over.
+A target misses when its symmetry-aware rotation error is 5 deg or more, MSPD is 5 px or more, or
+(articulated objects) a joint is 3 deg (or mm) or more off. Some misses put the object on the very
+same pixels as the truth: a flat object tilted while seen face-on, a chain of alike links read
+from its other end or turned over, a nearly round object turned about its near-axis.
 For every target this measures the *projected surface distance*: the object's surface sampled
 densely (area-weighted, the same samples for both) at the estimated and at the true pose and joint
 values, projected, and the 95th percentile of the nearest-neighbour distances (px) between the two
@@ -11,7 +12,7 @@ average away). Misses below ``--same-px`` (default 1.5 px: what a 3 px shift alo
 at 800 mm gives; the ruler turned over gives 1.1 px) are counted as
 explaining the image as well as the truth does.
 
-Usage: .venv/bin/python benchmarks/articulated_ambiguity.py EVAL_OUT_DIR [--same-px 1.5] [--samples 4000]
+Usage: .venv/bin/python benchmarks/ambiguity.py EVAL_OUT_DIR [--same-px 1.5] [--samples 4000]
 Prints a markdown table per object and writes ``ambiguity.json`` into EVAL_OUT_DIR.
 """
 
@@ -43,14 +44,15 @@ def surface_samples(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int =
     return face, np.column_stack([1 - u - v, u, v])
 
 
-def projected_surface_distance(model: ArticulatedModel, K: np.ndarray, est: tuple, gt: tuple, n: int = 4000) -> float:
+def projected_surface_distance(model, K: np.ndarray, est: tuple, gt: tuple, n: int = 4000) -> float:
     """95th percentile (px) of the nearest-neighbour distances, both ways, between the object's
     projected surface samples at ``est`` and at ``gt`` = (R (3, 3), t (3,) mm, joints): an
-    image-space ADD-S that a part of the object moved by a few pixels does not average away."""
+    image-space ADD-S that a part of the object moved by a few pixels does not average away. For a
+    rigid model the joints are ignored."""
     pts = []
     face = bary = None
     for R, t, q in (est, gt):
-        posed = model.posed(q)
+        posed = model.posed(q) if isinstance(model, ArticulatedModel) else model
         V, F = np.asarray(posed.vertices, np.float64), np.asarray(posed.faces)
         if face is None:
             face, bary = surface_samples(V, F, n)
@@ -77,11 +79,10 @@ def main() -> None:
     per: dict[str, dict[str, int]] = {}
     for r in rows:
         m = models[int(r["obj_id"])]
-        if not isinstance(m, ArticulatedModel):
-            continue
         c = per.setdefault(r["obj_id"], {"targets": 0, "success": 0, "same_image": 0})
         c["targets"] += 1
-        if num(r, "rot_err_sym_deg") < 5 and num(r, "joint_err_max") < 3 and num(r, "mspd_px") < 5:
+        joints_ok = num(r, "joint_err_max") < 3 if r.get("joint_err_max") not in (None, "") else True
+        if num(r, "rot_err_sym_deg") < 5 and joints_ok and num(r, "mspd_px") < 5:
             c["success"] += 1
             continue
         if not r["est_R"]:
@@ -90,17 +91,18 @@ def main() -> None:
         if key not in cams:
             cams[key] = ds.image(*key).camera.K
         split = (lambda s: [float(x) for x in s.split()])
-        est = (np.reshape(split(r["est_R"]), (3, 3)), split(r["est_t"]), json.loads(r["est_joints"]))
-        gt = (np.reshape(split(r["gt_R"]), (3, 3)), split(r["gt_t"]), json.loads(r["gt_joints"]))
+        joints = (lambda k: json.loads(r[k]) if r.get(k) else {})
+        est = (np.reshape(split(r["est_R"]), (3, 3)), split(r["est_t"]), joints("est_joints"))
+        gt = (np.reshape(split(r["gt_R"]), (3, 3)), split(r["gt_t"]), joints("gt_joints"))
         if projected_surface_distance(m, cams[key], est, gt, a.samples) < a.same_px:
             c["same_image"] += 1
     print(f"| object | targets | success | misses | misses on the same pixels (< {a.same_px:g} px) | success or same pixels |")
     print("| --- | --- | --- | --- | --- | --- |")
     tot = {"targets": 0, "success": 0, "same_image": 0}
-    for o, c in sorted(per.items()):
+    for c in per.values():
         for k in tot:
             tot[k] += c[k]
-    for name, c in [*((f"{o} {models[int(o)].name}", c) for o, c in sorted(per.items())), ("all", tot)]:
+    for name, c in [*((f"{o} {models[int(o)].name}", c) for o, c in sorted(per.items(), key=lambda kv: int(kv[0]))), ("all", tot)]:
         miss = c["targets"] - c["success"]
         print(f"| {name} | {c['targets']} | {c['success'] / max(c['targets'], 1):.3f} | {miss} | {c['same_image']} | "
               f"{(c['success'] + c['same_image']) / max(c['targets'], 1):.3f} |")
