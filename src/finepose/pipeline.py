@@ -41,14 +41,6 @@ class PipelineOptions:
             shading and gradients with the image (``refine(appearance=True)``), not the fit alone
             (first 30 synthetic LM-O images: AR_MSPD 0.496 -> 0.511, within 6 deg 0.45 -> 0.47;
             first 16 real ones: 0.112 -> 0.117; 3-8% more time).
-        silhouette_weight, iou_weight: weights of the proposal mask's silhouette cues against the
-            grey appearance in the coarse hypotheses (see
-            :func:`~finepose.coarse.identify.coarse_hypotheses`), which also rank a proposal's
-            candidate objects. Tried in the full tier, 1 and 3 (the mask's shape counting for
-            more): first 30 synthetic YCB images AR_MSPD 0.140 -> 0.148 and synthetic LM-O coarse
-            within 20 deg 0.37 -> 0.44, but over all 100 synthetic LM-O images 0.534 -> 0.523
-            (coarse within 20 deg 0.377 -> 0.380), all 100 synthetic YCB 0.177 -> 0.178, real
-            LM-O 0.116 -> 0.114 and with CNN proposals 0.155 -> 0.139: not kept.
         segment_max_side_px: the object is segmented at most this size in the refinement.
         features: fine-alignment correspondence source (see :func:`finepose.fine.refine`).
         refine: False gives the nearest-exemplar baseline: the best hypothesis's pose, unrefined.
@@ -75,8 +67,6 @@ class PipelineOptions:
     screen_iterations: int = 8
     finalists: int = 1
     appearance: bool = True
-    silhouette_weight: float = 0.0
-    iou_weight: float = 1.5
     segment_max_side_px: int = 160
     features: str = "none"
     refine: bool = True
@@ -180,8 +170,7 @@ def _pairs(proposals, library, image, camera, models, opt: PipelineOptions):
         cands = [o for o in p.obj_ids if o in models]
         if not cands:
             continue
-        hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=opt.top_k * len(cands), mask=p.mask,
-                                 silhouette_weight=opt.silhouette_weight, iou_weight=opt.iou_weight)
+        hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=opt.top_k * len(cands), mask=p.mask)
         ranked: list[int] = []
         for h in hyps:
             if h.obj_id not in ranked:
