@@ -35,6 +35,28 @@ def test_find_objects_on_a_rendered_scene(found, scene, lmo_models):
         assert e.extra["hidden_fraction"] < 0.05 and e.extra["behind"] == [] and e.extra["in_front_of"] == []
 
 
+def test_a_proposal_pool_gives_the_same_estimates(found, scene, duck_ape_library, lmo_models, renderer):
+    """Two processes working on the image's proposals find exactly what one process finds."""
+    from finepose.pipeline import ProposalPool
+
+    image, cam, truths, masks = scene
+    models = {k: lmo_models[k] for k in (1, 9)}
+    with ProposalPool(duck_ape_library, models, processes=2) as pool:
+        pooled = find_objects(image, cam, duck_ape_library, models, renderer=renderer, pool=pool)
+    assert [e.obj_id for e in pooled] == [e.obj_id for e in found]
+    for a, b in zip(pooled, found):
+        np.testing.assert_array_equal(a.pose.R, b.pose.R)
+        np.testing.assert_array_equal(a.pose.t, b.pose.t)
+        assert a.score == b.score and (a.extra["mask"] == b.extra["mask"]).all()
+
+
+def test_a_proposal_pool_refuses_one_process(duck_ape_library, lmo_models):
+    from finepose.pipeline import ProposalPool
+
+    with pytest.raises(FineposeError, match="at least 2 processes"):
+        ProposalPool(duck_ape_library, {k: lmo_models[k] for k in (1, 9)}, processes=1)
+
+
 def test_an_image_without_the_objects_gives_nothing(duck_ape_library, lmo_models, camera):
     for seed in (0, 5):
         assert find_objects(noise_background(seed), camera, duck_ape_library, {k: lmo_models[k] for k in (1, 9)}) == []
@@ -86,7 +108,7 @@ def test_estimate_command(tmp_path, scene, duck_ape_library, lmo_root):
     (tmp_path / "camera.json").write_text(json.dumps(cam.to_dict()))
     lib = duck_ape_library.save(tmp_path / "lib.npz")
     cmd = [sys.executable, "-m", "finepose.cli", "estimate", str(imgs), "--library", str(lib), "--camera",
-           str(tmp_path / "camera.json"), "--models", str(lmo_root / "models"), "--out", str(tmp_path / "out")]
+           str(tmp_path / "camera.json"), "--models", str(lmo_root / "models"), "--out", str(tmp_path / "out"), "--workers", "2"]
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     poses = read_poses_json(tmp_path / "out" / "scene" / "poses.json")

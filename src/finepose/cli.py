@@ -180,6 +180,7 @@ def demo_cmd(
     tier: str = typer.Option("full", "--tier", help="full: find the objects from the images alone; refine: fine alignment from perturbed true poses."),
     features: str = typer.Option("ensemble", "--features", help="Refine tier: bhog, shape-context, chamfer, ensemble or none."),
     proposals: str = typer.Option("classical", "--proposals", help="Full tier: region proposals from classical (colour superpixels + GrabCut) or cnn (the shipped network)."),
+    workers: int = typer.Option(2, "--workers", help="Full tier: processes working on each image (1: this process alone)."),
 ) -> None:
     """Find the 8 LM-O objects in a real LM-O image and a synthetic scene shipped with the package."""
     from finepose.demo import run_demo
@@ -189,6 +190,8 @@ def demo_cmd(
         return
     if tier != "full":
         raise FineposeError(f"--tier must be full or refine, got {tier!r}")
+    if workers < 1:
+        raise FineposeError(f"--workers must be at least 1, got {workers}")
     with _progress() as prog:
         task = prog.add_task("exemplar library (built once, then cached)", total=8)
         state = {}
@@ -200,7 +203,8 @@ def demo_cmd(
             else:
                 prog.advance(state["scene"])
 
-        report = run_demo(out, seed=seed, on_library=lambda _: prog.advance(task), on_scene=scene, proposals=proposals)
+        report = run_demo(out, seed=seed, on_library=lambda _: prog.advance(task), on_scene=scene, proposals=proposals,
+                            processes=workers)
     out_console.print(f"library: {'loaded from the cache' if report.library_cached else 'built and cached'} in {report.library_s:.1f} s")
     for sc in report.scenes:
         t = Table(title=f"{sc.scene} image: {sum(r.found for r in sc.rows)} of {len(sc.rows)} objects found in {sc.time_s:.1f} s")
@@ -359,12 +363,15 @@ def estimate_cmd(
     weights: Optional[Path] = typer.Option(None, "--weights", help="CNN checkpoint for --proposals cnn (default: the shipped LM-O network)."),
     crf: bool = typer.Option(False, "--crf", help="Dense CRF on the CNN's masks."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda, for the CNN."),
+    workers: int = typer.Option(1, "--workers", help="Processes working on each image (2: both cores of a 2-core machine on one image)."),
 ) -> None:
     """Find the library's objects in images: identity, visible mask and 6-DoF pose of each."""
     from finepose.coarse.library import Library
     from finepose.data.io import read_camera
     from finepose.pipeline import PipelineOptions, estimate_images, image_file_size, list_images
 
+    if workers < 1:
+        raise FineposeError(f"--workers must be at least 1, got {workers}")
     files = list_images(images)
     cam = read_camera(camera, image_id=image_id, default_size=image_file_size(files[0]))
     lib = Library.load(library)
@@ -386,7 +393,7 @@ def estimate_cmd(
                           ", ".join(f"{v:.0f}" for v in e.pose.t), f"{e.extra.get('hidden_fraction', 0):.0%}", f"{res.time_s:.2f}")
             prog.advance(task)
 
-        estimate_images(files, cam, lib, ms, out, opts, on_image=shown, proposer=proposer)
+        estimate_images(files, cam, lib, ms, out, opts, on_image=shown, proposer=proposer, processes=workers)
     out_console.print(t)
     out_console.print(f"wrote {out}/<image>/poses.json and overlay.png for {len(files)} image(s), and {out}/results.csv")
 
@@ -502,6 +509,8 @@ def eval_cmd(
         t.add_row(k, "–" if v is None else f"{v:.3f}")
     tm = outcome.summary["timing"]
     t.add_row("per object s (median / p90)", f"{tm['per_object_s_median']:.3f} / {tm['per_object_s_p90']:.3f}" if tm["per_object_s_median"] is not None else "–")
+    if tm.get("per_image_s_median") is not None:
+        t.add_row("per image s (median)", f"{tm['per_image_s_median']:.3f}")
     out_console.print(t)
     if outcome.summary["failures"]:
         console.print(f"{len(outcome.summary['failures'])} image(s) failed; see summary.json")

@@ -152,15 +152,17 @@ def _report(scene: str, image: np.ndarray, camera: Camera, truths: list[tuple[in
 
 
 def run_demo(out_dir: str | Path, seed: int = 0, on_library: Callable[[int], None] | None = None,
-             on_scene: Callable[[str], None] | None = None, proposals: str = "classical") -> DemoReport:
+             on_scene: Callable[[str], None] | None = None, proposals: str = "classical",
+             processes: int = 2) -> DemoReport:
     """Find the shipped objects in the real LM-O image and in a synthetic scene, from the images
     alone; write ``real.png``, ``synthetic.png`` (estimates drawn over the image),
     ``real_truth.png``, ``synthetic_truth.png`` and ``results.json`` to ``out_dir``.
 
     ``proposals="cnn"`` takes the region proposals from the shipped CNN (and also writes its
     instance masks, ``real_cnn.png`` and ``synthetic_cnn.png``); ``classical`` from colour
-    superpixels and GrabCut."""
-    from finepose.pipeline import PipelineOptions, find_objects
+    superpixels and GrabCut. ``processes`` work on each image (see
+    :class:`finepose.pipeline.ProposalPool`; 1: this process alone)."""
+    from finepose.pipeline import PipelineOptions, ProposalPool, find_objects
     from finepose.render.overlay import draw_overlay
     from finepose.render.renderer import default_renderer
 
@@ -188,22 +190,27 @@ def run_demo(out_dir: str | Path, seed: int = 0, on_library: Callable[[int], Non
     renderer = default_renderer()
     reports, images = [], {}
     opts = PipelineOptions()
-    for name, image, camera, truths in (("real", real, cam, real_truth), ("synthetic", syn_image, syn_cam, syn_truth)):
-        if on_scene is not None:
-            on_scene(name)
-        t1 = time.perf_counter()
-        props = None
-        if segmenter is not None:
-            from finepose.cnn import draw_instances
+    pool = ProposalPool(library, models, processes) if processes > 1 else None
+    try:
+        for name, image, camera, truths in (("real", real, cam, real_truth), ("synthetic", syn_image, syn_cam, syn_truth)):
+            if on_scene is not None:
+                on_scene(name)
+            t1 = time.perf_counter()
+            props = None
+            if segmenter is not None:
+                from finepose.cnn import draw_instances
 
-            inst = segmenter.segment(image)
-            props = segmenter.proposals(image, list(library.object_ids), instances=inst)
-            images[f"{name}_cnn.png"] = draw_instances(image, inst)
-        ests = find_objects(image, camera, library, models, opts, proposals=props, renderer=renderer)
-        dt = time.perf_counter() - t1
-        reports.append(_report(name, image, camera, truths, ests, models, dt, f"{name}.png"))
-        images[f"{name}.png"] = draw_overlay(renderer, camera, image, [(models[e.obj_id], e.pose) for e in ests])
-        images[f"{name}_truth.png"] = draw_overlay(renderer, camera, image, [(models[o], p) for o, p, _ in truths])
+                inst = segmenter.segment(image)
+                props = segmenter.proposals(image, list(library.object_ids), instances=inst)
+                images[f"{name}_cnn.png"] = draw_instances(image, inst)
+            ests = find_objects(image, camera, library, models, opts, proposals=props, renderer=renderer, pool=pool)
+            dt = time.perf_counter() - t1
+            reports.append(_report(name, image, camera, truths, ests, models, dt, f"{name}.png"))
+            images[f"{name}.png"] = draw_overlay(renderer, camera, image, [(models[e.obj_id], e.pose) for e in ests])
+            images[f"{name}_truth.png"] = draw_overlay(renderer, camera, image, [(models[o], p) for o, p, _ in truths])
+    finally:
+        if pool is not None:
+            pool.close()
     report = DemoReport(reports, cached, library_s, extra={"proposals": proposals})
     out_dir = Path(out_dir)
     with atomic_path(out_dir) as tmp:

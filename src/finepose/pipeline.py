@@ -84,12 +84,15 @@ def find_objects(
     options: PipelineOptions | None = None,
     proposals: Sequence[Proposal] | None = None,
     renderer: Renderer | None = None,
+    pool: "ProposalPool | None" = None,
 ) -> list[Estimate]:
     """Every library object found in ``image`` (H, W, 3) RGB uint8 seen by ``camera``, best first.
 
     ``models`` maps object ids to their models (those of the library; extra ones are ignored).
-    ``proposals`` replaces the classical proposals (e.g. CNN ones). Each :class:`Estimate` has the
-    pose, ``score`` (0..1, see :class:`PipelineOptions`; the nearest-exemplar baseline gives the
+    ``proposals`` replaces the classical proposals (e.g. CNN ones). ``pool`` (a
+    :class:`ProposalPool` of the same library and models) identifies and refines the proposals in
+    its processes side by side; the results are the same as without it. Each :class:`Estimate` has
+    the pose, ``score`` (0..1, see :class:`PipelineOptions`; the nearest-exemplar baseline gives the
     proposal's score instead), ``box`` (the projected model's visible box), ``coarse_pose``, and
     in ``extra``: ``mask`` (H, W bool, the pixels where this object is in front),
     ``hidden_fraction`` (share of its silhouette that objects in front hide), ``in_front_of`` /
@@ -102,11 +105,10 @@ def find_objects(
     # The work is many small matrices: one BLAS/OpenMP thread is faster than many (measured: the
     # image's background GMM fits in 0.13 s instead of 1.75 s).
     with threadpool_limits(1):
-        return _find_objects(image, camera, library, models, opt, proposals, renderer)
+        return _find_objects(image, camera, library, models, opt, proposals, renderer, pool)
 
 
-def _find_objects(image, camera, library, models, opt: PipelineOptions, proposals, renderer) -> list[Estimate]:
-    from finepose.fine.refine import refine, shading_agreement, silhouette_iou
+def _find_objects(image, camera, library, models, opt: PipelineOptions, proposals, renderer, pool) -> list[Estimate]:
     from finepose.propose.classical import propose_regions
 
     camera.check_image(image, "image")
@@ -117,16 +119,63 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
     t0 = time.perf_counter()
     if proposals is None:
         proposals = propose_regions(image, camera, library, {o: models[o].diameter_mm for o in lib_ids}, obj_ids=lib_ids,
-                                    per_object=opt.per_object, depth_range_mm=opt.depth_range_mm)
-    found: list[Estimate] = []
-    for p, o, hyps in _pairs(proposals, library, image, camera, models, opt):
+                                    per_object=opt.per_object, depth_range_mm=opt.depth_range_mm,
+                                    threads=pool.processes if pool is not None else 1)
+    plan = _plan(proposals, models, opt)
+    if pool is not None and len(plan) > 1:
+        per_proposal = pool.map(image, camera, plan, opt)
+    else:
+        per_proposal = [_estimate_proposal(p, n, image, camera, library, models, opt, renderer) for p, n in plan]
+    found = [e for ests in per_proposal for e in ests]
+    kept, sils = _suppress(found, models, camera, renderer, opt)
+    keep = [i for i, e in enumerate(kept) if e.score >= opt.min_score]
+    kept = [kept[i] for i in keep]
+    _depth_order(kept, [sils[i] for i in keep], models, camera, renderer)
+    elapsed = time.perf_counter() - t0
+    for e in kept:
+        e.time_s = elapsed / max(len(kept), 1)
+    return kept
+
+
+def _plan(proposals: Sequence[Proposal], models, opt: PipelineOptions) -> list[tuple[Proposal, int]]:
+    """The proposals to identify and refine, strongest first, each with how many of its candidate
+    objects to refine (``candidates``, fewer where it has fewer), at most ``max_refine`` pairs."""
+    plan: list[tuple[Proposal, int]] = []
+    n = 0
+    for p in sorted(proposals, key=lambda p: -p.score):
+        if n >= opt.max_refine:
+            break
+        k = min(opt.candidates, sum(o in models for o in p.obj_ids), opt.max_refine - n)
+        if k > 0:
+            plan.append((p, k))
+            n += k
+    return plan
+
+
+def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, models, opt: PipelineOptions,
+                       renderer) -> list[Estimate]:
+    """One proposal's estimates: its candidate objects ranked by their best coarse hypothesis
+    (appearance and silhouette), the best ``n_objects`` refined from their ``top_k`` hypotheses.
+    Colour ranks the objects with colours; candidates without colours are told apart by shape alone."""
+    from finepose.coarse.identify import coarse_hypotheses
+    from finepose.fine.refine import refine, shading_agreement, silhouette_iou
+
+    cands = [o for o in p.obj_ids if o in models]
+    hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=opt.top_k * len(cands), mask=p.mask)
+    ranked: list[int] = []
+    for h in hyps:
+        if h.obj_id not in ranked:
+            ranked.append(h.obj_id)
+    out: list[Estimate] = []
+    for o in ranked[:n_objects]:
+        mine = [h for h in hyps if h.obj_id == o][: opt.top_k]
         if not opt.refine:
-            h = hyps[0]
-            found.append(Estimate(o, h.pose, score=p.score, coarse_pose=h.pose, box=p.box,
-                                  extra={"proposal_score": p.score, "exemplar": h.exemplar, "roll_deg": h.roll_deg}))
+            h = mine[0]
+            out.append(Estimate(o, h.pose, score=p.score, coarse_pose=h.pose, box=p.box,
+                                extra={"proposal_score": p.score, "exemplar": h.exemplar, "roll_deg": h.roll_deg}))
             continue
         proxy = models[o].proxy()
-        screened = sorted(hyps, key=lambda h: -silhouette_iou(renderer, camera, proxy, h.pose, p.mask))
+        screened = sorted(mine, key=lambda h: -silhouette_iou(renderer, camera, proxy, h.pose, p.mask))
         # No box: refine's box term wants the object's exact box, which a proposal's is not
         # (measured on synthetic scenes: with the proposal box widened by 15%, 29% of good coarse
         # poses ended within 6 deg; without a box, all of them). Every hypothesis is a start of one
@@ -144,42 +193,69 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
         won = screened[est.extra.get("start", 0)] if est.extra.get("start", 0) < len(screened) else screened[0]
         est.coarse_pose = won.pose
         # The detection score: the outline's fit and the shading inside it (see PipelineOptions).
-        shade = shading_agreement(renderer, camera, models[o].proxy(), est.pose, image)
+        shade = shading_agreement(renderer, camera, proxy, est.pose, image)
         est.extra.update(fit_score=est.score, shading=shade, proposal_score=p.score, exemplar=won.exemplar, roll_deg=won.roll_deg)
         est.score = 0.5 * (est.score + max(shade, 0.0))
-        found.append(est)
-    kept, sils = _suppress(found, models, camera, renderer, opt)
-    keep = [i for i, e in enumerate(kept) if e.score >= opt.min_score]
-    kept = [kept[i] for i in keep]
-    _depth_order(kept, [sils[i] for i in keep], models, camera, renderer)
-    elapsed = time.perf_counter() - t0
-    for e in kept:
-        e.time_s = elapsed / max(len(kept), 1)
-    return kept
+        out.append(est)
+    return out
 
 
-def _pairs(proposals, library, image, camera, models, opt: PipelineOptions):
-    """(proposal, object, hypotheses) to refine, strongest proposals first, at most ``max_refine``.
-    A proposal's candidate objects are ranked by their best coarse hypothesis (appearance and
-    silhouette), and the best ``candidates`` kept: colour ranks the objects with colours, and
-    candidates without colours are told apart by shape alone."""
-    from finepose.coarse.identify import coarse_hypotheses
+class ProposalPool:
+    """Processes that identify and refine one image's proposals side by side (``find_objects(...,
+    pool=)``), so that one image uses several cores: each holds the library, the models and a
+    renderer of its own (started once, ~2 s). The results are those of one process.
 
-    n = 0
-    for p in sorted(proposals, key=lambda p: -p.score):
-        cands = [o for o in p.obj_ids if o in models]
-        if not cands:
-            continue
-        hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=opt.top_k * len(cands), mask=p.mask)
-        ranked: list[int] = []
-        for h in hyps:
-            if h.obj_id not in ranked:
-                ranked.append(h.obj_id)
-        for o in ranked[: opt.candidates]:
-            yield p, o, [h for h in hyps if h.obj_id == o][: opt.top_k]
-            n += 1
-            if n >= opt.max_refine:
-                return
+    Args:
+        library, models: those ``find_objects`` is called with.
+        processes: worker processes (at least 2).
+
+    Use as a context manager or call :meth:`close`."""
+
+    def __init__(self, library: Library, models: Mapping[int, ObjectModel], processes: int = 2):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        if processes < 2:
+            raise FineposeError(f"a ProposalPool needs at least 2 processes, got {processes}")
+        if mp.current_process().daemon:
+            raise FineposeError("cannot start proposal processes inside a daemon worker process "
+                                "(e.g. one of `finepose eval --workers N` with N > 1): use --workers 1")
+        for m in models.values():
+            m.proxy()  # simplified once here, not in every process
+        # Spawned, not forked: a forked child would inherit this process's GL context.
+        self._pool = ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"), initializer=_pool_init,
+                                         initargs=(library, dict(models)))
+        self.processes = processes
+
+    def map(self, image: np.ndarray, camera: Camera, plan: Sequence[tuple[Proposal, int]],
+            opt: PipelineOptions) -> list[list[Estimate]]:
+        """:func:`_estimate_proposal` of every (proposal, objects) pair of ``plan``, in its order."""
+        return list(self._pool.map(_pool_task, [(image, camera, p, n, opt) for p, n in plan]))
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> "ProposalPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+_POOL_STATE: dict = {}
+
+
+def _pool_init(library: Library, models: dict) -> None:
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)  # as find_objects does
+    _POOL_STATE.update(library=library, models=models, renderer=default_renderer())
+
+
+def _pool_task(args) -> list[Estimate]:
+    image, camera, p, n, opt = args
+    st = _POOL_STATE
+    return _estimate_proposal(p, n, image, camera, st["library"], st["models"], opt, st["renderer"])
 
 
 def _suppress(found: list[Estimate], models, camera: Camera, renderer: Renderer,
@@ -270,21 +346,35 @@ def estimate_images(
     options: PipelineOptions | None = None,
     on_image: Callable[[ImageResult], None] | None = None,
     proposer: Callable[[np.ndarray], Sequence[Proposal]] | None = None,
+    processes: int = 1,
 ) -> list[ImageResult]:
     """:func:`find_objects` on every image file (with ``proposer(image)``'s region proposals
-    instead of the classical ones when given, e.g. :meth:`finepose.cnn.Segmenter.proposals`); per image ``OUT/<stem>/poses.json`` and
-    ``overlay.png``, and ``OUT/results.csv`` (BOP format, ``scene_id`` 0, ``im_id`` the image's
-    index) for all. Every file is written atomically; an unreadable image or one of the wrong size
-    stops the run before any work on it, with the file named."""
+    instead of the classical ones when given, e.g. :meth:`finepose.cnn.Segmenter.proposals`), each
+    image with ``processes`` processes (a :class:`ProposalPool` when more than one); per image
+    ``OUT/<stem>/poses.json`` and ``overlay.png``, and ``OUT/results.csv`` (BOP format,
+    ``scene_id`` 0, ``im_id`` the image's index) for all. Every file is written atomically; an
+    unreadable image or one of the wrong size stops the run before any work on it, with the file
+    named."""
+    out = Path(out)
+    for path in images:  # every image readable and of the camera's size before any work
+        _check_image_file(path, camera)
+    if processes < 1:
+        raise FineposeError(f"processes must be at least 1, got {processes}")
+    renderer = default_renderer()
+    pool = ProposalPool(library, models, processes) if processes > 1 else None
+    try:
+        return _estimate_images(images, camera, library, models, out, options, on_image, proposer, renderer, pool)
+    finally:
+        if pool is not None:
+            pool.close()
+
+
+def _estimate_images(images, camera, library, models, out, options, on_image, proposer, renderer, pool) -> list[ImageResult]:
     from finepose.data.bop import BopResult, write_results_csv
     from finepose.data.io import read_image, write_image, write_json
     from finepose.data.poses import estimates_record
     from finepose.render.overlay import draw_overlay
 
-    out = Path(out)
-    for path in images:  # every image readable and of the camera's size before any work
-        _check_image_file(path, camera)
-    renderer = default_renderer()
     stems: dict[str, int] = {}
     results: list[ImageResult] = []
     rows: list = []
@@ -292,7 +382,7 @@ def estimate_images(
         image = read_image(path, camera)
         t0 = time.perf_counter()
         props = proposer(image) if proposer is not None else None
-        ests = find_objects(image, camera, library, models, options, proposals=props, renderer=renderer)
+        ests = find_objects(image, camera, library, models, options, proposals=props, renderer=renderer, pool=pool)
         dt = time.perf_counter() - t0
         stem = path.stem
         stems[stem] = stems.get(stem, 0) + 1

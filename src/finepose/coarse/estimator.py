@@ -3,7 +3,9 @@ Seeing 3D Chairs does) and ``pipeline`` (coarse hypotheses refined by fine align
 kept). In the ``full`` tier both run :func:`finepose.pipeline.find_objects` on the image alone
 (``pipeline`` refines, ``nearest-exemplar`` does not); its settings are options
 (``--option per_object=3`` etc., see :class:`finepose.pipeline.PipelineOptions`); ``--option
-proposals=cnn [weights=W.pt] [crf=true]`` takes the CNN's region proposals instead of the classical ones."""
+proposals=cnn [weights=W.pt] [crf=true]`` takes the CNN's region proposals instead of the classical ones;
+``--option processes=2`` works on each image with that many processes
+(:class:`finepose.pipeline.ProposalPool`; with ``--workers 1``, as the images then come one at a time)."""
 
 from __future__ import annotations
 
@@ -37,7 +39,7 @@ class NearestExemplarEstimator(Estimator):
     refines = False
 
     def __init__(self, models, library: str | None = None, views: str = "thesis", silhouette_weight: float = 0.0,
-                 proposals: str = "classical", weights: str | None = None, crf: bool = False, **kw):
+                 proposals: str = "classical", weights: str | None = None, crf: bool = False, processes: int = 1, **kw):
         from dataclasses import fields
 
         from finepose.pipeline import PipelineOptions
@@ -68,6 +70,10 @@ class NearestExemplarEstimator(Estimator):
             self.segmenter.check_objects(list(self.library.object_ids), "the library")
         elif weights is not None or crf:
             raise FineposeError("options weights and crf are for proposals=cnn")
+        self.processes = int(processes)
+        if self.processes < 1:
+            raise FineposeError(f"option processes must be at least 1, got {processes}")
+        self._pool = None
 
     def _proposals(self, image):
         """The CNN's proposals, or None for the classical ones."""
@@ -76,7 +82,12 @@ class NearestExemplarEstimator(Estimator):
     def estimate_image(self, image, camera) -> list[Estimate]:
         from finepose.pipeline import find_objects
 
-        return find_objects(image, camera, self.library, self.models, self.pipeline_options, proposals=self._proposals(image))
+        if self.processes > 1 and self._pool is None:
+            from finepose.pipeline import ProposalPool
+
+            self._pool = ProposalPool(self.library, self.models, self.processes)
+        return find_objects(image, camera, self.library, self.models, self.pipeline_options, proposals=self._proposals(image),
+                            pool=self._pool)
 
     def estimate_target(self, image, camera, target: TargetInput) -> Estimate:
         from finepose.coarse.identify import coarse_hypotheses, segment_in_box

@@ -474,6 +474,13 @@ def _metrics_block(rows: list[dict[str, Any]], image_width: int) -> dict[str, An
     return out
 
 
+
+def _median_time(rows: list[dict]) -> float | None:
+    """Median time of the targets that got an estimate (None when none did)."""
+    t = [r["time_s"] for r in rows if r["time_s"] > 0]
+    return float(np.median(t)) if t else None
+
+
 def summarize(cfg: EvalConfig, rows, outs, source: str, n_workers: int, wall_s: float, has_coarse: bool,
               image_width: int = 640) -> dict[str, Any]:
     """The run's ``summary.json``; ``image_width`` scales the MSPD thresholds (BOP: width / 640)."""
@@ -497,8 +504,9 @@ def summarize(cfg: EvalConfig, rows, outs, source: str, n_workers: int, wall_s: 
         block = _metrics_block(sub, width)
         per_obj[str(obj_id)] = {"n_targets": len(sub), **{k: block[k] for k in (
             "ar_mssd", "ar_mspd", "recall_adds_0.1d", "rot_err_deg_median", "trans_err_mm_median", "within_6deg")},
-            "time_s_median": float(np.median([r["time_s"] for r in sub]))}
-    times = [r["time_s"] for r in rows if r["failed"] is None or not str(r["failed"]).startswith("image failed")]
+            "time_s_median": _median_time(sub)}
+    # Targets nothing was matched to (full tier) took no time of their own: left out of the times.
+    times = [r["time_s"] for r in rows if r["time_s"] > 0]
     img_times = [o["image_time_s"] for o in outs if not o["error"]]
     return {
         "dataset": str(cfg.dataset), "split": cfg.split, "estimator": cfg.estimator, "tier": cfg.tier,

@@ -285,14 +285,20 @@ def _main_component(mask: np.ndarray, centre_xy: tuple[float, float]) -> np.ndar
     other component at least half its size (an occluder may cut an object in two)."""
     import cv2
 
-    n, lab, stats, cents = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    box = mask_box(mask)
+    if box is None:
+        return mask
+    x0, y0, w, h = (int(v) for v in box)  # labelled inside the mask's box only: the same, faster
+    n, lab, stats, cents = cv2.connectedComponentsWithStats(mask[y0:y0 + h, x0:x0 + w].astype(np.uint8), connectivity=8)
     if n <= 2:
         return mask
     area = stats[1:, cv2.CC_STAT_AREA].astype(float)
-    d = np.hypot(cents[1:, 0] - centre_xy[0], cents[1:, 1] - centre_xy[1])
+    d = np.hypot(cents[1:, 0] + x0 - centre_xy[0], cents[1:, 1] + y0 - centre_xy[1])
     best = int(np.argmax(area / (1.0 + d / np.sqrt(area.max()))))
     keep = [1 + i for i in range(n - 1) if i == best or area[i] >= 0.5 * area[best]]
-    return np.isin(lab, keep)
+    out = np.zeros_like(mask, dtype=bool)
+    out[y0:y0 + h, x0:x0 + w] = np.isin(lab, keep)
+    return out
 
 
 def propose_regions(
@@ -308,6 +314,7 @@ def propose_regions(
     merge_iou: float = 0.6,
     grabcut: bool = True,
     seed: int = 0,
+    threads: int = 1,
 ) -> list[Proposal]:
     """Instance proposals for the library's objects in ``image`` (H, W, 3) RGB uint8.
 
@@ -329,7 +336,8 @@ def propose_regions(
     full-tier identification 0.07 -> 0.19 with two candidates per proposal). Proposals of
     different objects covering the same pixels (mask IoU >= ``merge_iou``) are merged into one
     with all of them as candidates. Returns proposals best first; every candidate list is sorted
-    by the mean log-likelihood ratio inside the mask.
+    by the mean log-likelihood ratio inside the mask. ``threads`` > 1 cuts the windows in that many
+    threads (the same proposals).
     """
     camera.check_image(image, "image")
     ids = [int(o) for o in (obj_ids if obj_ids is not None else library.object_ids)]
@@ -386,28 +394,42 @@ def propose_regions(
                    for idx in regions)
 
     painted: dict[int, np.ndarray] = {}
-    cut: dict[tuple, np.ndarray] = {}  # (evidence map, window) -> mask: objects sharing a map share windows
-    blob: dict[tuple, bool] = {}
+    windows: list[tuple[int, tuple, float]] = []  # (object, window, score)
     for o in colored + plain:
         key = id(maps[o])
         if key not in painted:
             painted[key] = sp.paint(maps[o])
+        windows += [(o, box, score) for box, score in candidate_windows(painted[key], sides[o], top_n=per_object)]
+    # (evidence map, window) -> mask: objects sharing a map share windows. The cuts are
+    # independent and GrabCut releases the GIL (and its RNG is per thread): threads share them.
+    todo = list(dict.fromkeys((id(maps[o]), box) for o, box, _ in windows))
+
+    def cut_window(kb: tuple) -> np.ndarray:
+        return _window_mask(image, painted[kb[0]], kb[1], min_area_px, grabcut)
+
+    if threads > 1 and len(todo) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as ex:
+            cut = dict(zip(todo, ex.map(cut_window, todo)))
+    else:
+        cut = {kb: cut_window(kb) for kb in todo}
+    blob: dict[tuple, bool] = {}
+    for o, box, score in windows:
+        key = id(maps[o])
         llr_map = painted[key]
-        for box, score in candidate_windows(llr_map, sides[o], top_n=per_object):
-            if (key, box) not in cut:
-                cut[key, box] = _window_mask(image, llr_map, box, min_area_px, grabcut)
-            mask = cut[key, box]
-            if mask.sum() < min_area_px:
+        mask = cut[key, box]
+        if mask.sum() < min_area_px:
+            continue
+        if o in plain:
+            # A window over several touching plain objects: their colour regions stand for it.
+            if (key, box) not in blob:
+                blob[key, box] = spans_regions(mask) >= 2
+            if blob[key, box]:
                 continue
-            if o in plain:
-                # A window over several touching plain objects: their colour regions stand for it.
-                if (key, box) not in blob:
-                    blob[key, box] = spans_regions(mask) >= 2
-                if blob[key, box]:
-                    continue
-            mbox = mask_box(mask)
-            objs = [o] + [q for q in plain_fitting(mbox) if q != o] if o in plain else [o]
-            raw.append(Proposal(mask, mbox, score, [(q, float(llr_map[mask].mean())) for q in objs]))
+        mbox = mask_box(mask)
+        objs = [o] + [q for q in plain_fitting(mbox) if q != o] if o in plain else [o]
+        raw.append(Proposal(mask, mbox, score, [(q, float(llr_map[mask].mean())) for q in objs]))
     raw.sort(key=lambda p: -p.score)
     merged: list[Proposal] = []
     for p in raw:
