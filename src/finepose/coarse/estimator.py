@@ -56,6 +56,10 @@ class NearestExemplarEstimator(Estimator):
         # Evaluation keeps every estimate (recall and AR count them all; precision is reported).
         pipe.setdefault("min_score", 0.0)
         self.pipeline_options = PipelineOptions(**pipe)
+        self.processes = coerce_option("processes", processes, 1)
+        if self.processes < 1:
+            raise FineposeError(f"option processes must be at least 1, got {processes}")
+        self._pool = None
         if proposals not in ("classical", "cnn"):
             raise FineposeError(f"option proposals must be classical or cnn, got {proposals!r}")
         self.proposals = proposals
@@ -64,16 +68,13 @@ class NearestExemplarEstimator(Estimator):
         if proposals == "cnn":
             from finepose.cnn import CrfParams, Segmenter, shipped_weights
 
-            # One torch thread per process: evaluation runs one worker per core.
+            # One torch thread per process (evaluation runs one worker per core), or as many as the
+            # image's processes: they wait for the network's proposals.
             self.segmenter = Segmenter(weights or shipped_weights(), crf=CrfParams() if str(crf).lower() in ("1", "true", "yes") else None,
-                                       threads=1)
+                                       threads=self.processes)
             self.segmenter.check_objects(list(self.library.object_ids), "the library")
         elif weights is not None or crf:
             raise FineposeError("options weights and crf are for proposals=cnn")
-        self.processes = int(processes)
-        if self.processes < 1:
-            raise FineposeError(f"option processes must be at least 1, got {processes}")
-        self._pool = None
 
     def _proposals(self, image):
         """The CNN's proposals, or None for the classical ones."""
