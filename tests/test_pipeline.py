@@ -35,6 +35,28 @@ def test_find_objects_on_a_rendered_scene(found, scene, lmo_models):
         assert e.extra["hidden_fraction"] < 0.05 and e.extra["behind"] == [] and e.extra["in_front_of"] == []
 
 
+def test_colour_evidence_weighs_in_the_choice_among_candidates(scene, duck_ape_library, lmo_models, renderer):
+    """A proposal over the duck with both objects as candidates (and both among its coarse
+    hypotheses): shape and appearance pick the duck; colour evidence for the ape strong enough
+    outweighs them, as ``colour_weight`` says."""
+    from finepose.pipeline import PipelineOptions, _estimate_proposal
+    from finepose.propose import Proposal
+
+    image, cam, truths, masks = scene
+    models = {k: lmo_models[k] for k in (1, 9)}
+
+    def chosen(colour: dict, weight: float) -> int:
+        p = Proposal(masks[9], mask_box(masks[9]), 1.0, [(o, colour[o]) for o in (9, 1)])
+        opt = PipelineOptions(refine=False, colour_weight=weight, top_k=20)  # both objects among the hypotheses
+        (est,) = _estimate_proposal(p, 1, image, cam, duck_ape_library, models, opt, renderer)
+        return est.obj_id
+
+    assert chosen({9: 0.0, 1: 0.0}, 4.0) == 9  # no colour difference: shape decides
+    assert chosen({9: -3.0, 1: 3.0}, 0.0) == 9  # colour not weighed
+    assert chosen({9: -3.0, 1: 3.0}, 4.0) == 1  # 24 z-score points of colour for the ape
+    assert chosen({9: 3.0, 1: -3.0}, 4.0) == 9
+
+
 def test_a_proposal_pool_gives_the_same_estimates(found, scene, duck_ape_library, lmo_models, renderer):
     """Two processes working on the image's proposals find exactly what one process finds."""
     from finepose.pipeline import ProposalPool

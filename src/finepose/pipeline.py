@@ -30,6 +30,16 @@ class PipelineOptions:
             One: the refinements are better spent on more proposals than on a second candidate
             (full tier, against 2: real LM-O first 16 images AR_MSPD 0.117 -> 0.130, synthetic
             YCB first 30 images 0.090 -> 0.140, synthetic LM-O first 30 0.511 -> 0.507).
+        colour_weight: a proposal's candidate objects are ranked by their best coarse hypothesis's
+            score plus this x their colour evidence in the proposal's mask (the mean log-likelihood
+            ratio of :func:`~finepose.propose.classical.propose_regions`): the exemplars' grey HOG
+            and silhouettes confuse objects of similar shape that colour tells apart, and colour
+            alone confuses similar colours (measured on the 103 proposals of two or more candidates
+            that cover an object, 100 synthetic LM-O images: the true object first for 55% with
+            weight 0, 50% by colour alone, 61 / 67 / 68 / 68 / 68% with weight 1 / 2 / 4 / 6 / 16;
+            full tier with 4 against 0: synthetic LM-O AR_MSPD 0.534 -> 0.552, identification
+            0.705 -> 0.739; real LM-O 0.116 either way, recall 0.205 -> 0.208; synthetic YCB,
+            whose plain objects share one evidence map, 0.177 -> 0.171).
         top_k: coarse hypotheses (exemplar, roll) per (proposal, object), ordered by the IoU of
             their rendered silhouette with the proposal's mask, all starts of its refinement.
         max_refine: at most this many (proposal, object) pairs are refined per image, the
@@ -61,6 +71,7 @@ class PipelineOptions:
 
     per_object: int = 3
     candidates: int = 1
+    colour_weight: float = 4.0
     top_k: int = 3
     max_refine: int = 8
     max_iterations: int = 15
@@ -155,17 +166,21 @@ def _plan(proposals: Sequence[Proposal], models, opt: PipelineOptions) -> list[t
 def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, models, opt: PipelineOptions,
                        renderer) -> list[Estimate]:
     """One proposal's estimates: its candidate objects ranked by their best coarse hypothesis
-    (appearance and silhouette), the best ``n_objects`` refined from their ``top_k`` hypotheses.
-    Colour ranks the objects with colours; candidates without colours are told apart by shape alone."""
+    (appearance and silhouette) plus ``colour_weight`` x their colour evidence, the best
+    ``n_objects`` refined from their ``top_k`` hypotheses. Only candidates among the proposal's
+    ``top_k`` x (number of candidates) best hypotheses are ranked: the coarse scores filter, colour
+    orders what passes. Candidates without colours share one evidence map, so shape alone tells
+    them apart."""
     from finepose.coarse.identify import coarse_hypotheses
     from finepose.fine.refine import refine, shading_agreement, silhouette_iou
 
     cands = [o for o in p.obj_ids if o in models]
     hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=opt.top_k * len(cands), mask=p.mask)
-    ranked: list[int] = []
+    best: dict[int, float] = {}
     for h in hyps:
-        if h.obj_id not in ranked:
-            ranked.append(h.obj_id)
+        best.setdefault(h.obj_id, h.score)  # best first
+    colour = dict(p.candidates)
+    ranked = sorted(best, key=lambda o: -(best[o] + opt.colour_weight * colour.get(o, 0.0)))
     out: list[Estimate] = []
     for o in ranked[:n_objects]:
         mine = [h for h in hyps if h.obj_id == o][: opt.top_k]
