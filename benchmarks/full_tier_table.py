@@ -37,7 +37,8 @@ def main() -> None:
     print("\n".join(lines))
     print(f"\ndetection precision {m['detection_precision']:.3f}, recall {m['detection_recall']:.3f}, identification "
           f"{m['classification_accuracy']:.3f}, coarse within 20 deg {m['coarse_within_20deg']:.3f}; per image "
-          f"{summary['timing']['per_image_s_median']:.2f} s median ({summary['timing']['workers']} workers)")
+          f"{summary['timing']['per_image_s_median']:.2f} s median ({summary['timing']['workers']} worker(s), "
+          f"{summary['options'].get('processes', 1)} process(es) per image)")
 
 
 if __name__ == "__main__":
