@@ -79,6 +79,15 @@ def test_a_proposal_pool_refuses_one_process(duck_ape_library, lmo_models):
         ProposalPool(duck_ape_library, {k: lmo_models[k] for k in (1, 9)}, processes=1)
 
 
+def test_a_proposal_pool_of_other_models_is_refused(scene, duck_ape_library, lmo_models):
+    from finepose.pipeline import ProposalPool
+
+    image, cam, truths, masks = scene
+    with ProposalPool(duck_ape_library, {k: lmo_models[k] for k in (1, 9)}, processes=2) as pool:
+        with pytest.raises(FineposeError, match="another library or models"):
+            find_objects(image, cam, duck_ape_library, {k: lmo_models[k] for k in (1, 9)}, pool=pool)
+
+
 def test_an_image_without_the_objects_gives_nothing(duck_ape_library, lmo_models, camera):
     for seed in (0, 5):
         assert find_objects(noise_background(seed), camera, duck_ape_library, {k: lmo_models[k] for k in (1, 9)}) == []

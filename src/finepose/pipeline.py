@@ -31,8 +31,9 @@ class PipelineOptions:
             (full tier, against 2: real LM-O first 16 images AR_MSPD 0.117 -> 0.130, synthetic
             YCB first 30 images 0.090 -> 0.140, synthetic LM-O first 30 0.511 -> 0.507).
         colour_weight: a proposal's candidate objects are ranked by their best coarse hypothesis's
-            score plus this x their colour evidence in the proposal's mask (the mean log-likelihood
-            ratio of :func:`~finepose.propose.classical.propose_regions`): the exemplars' grey HOG
+            score plus this x their score in the proposal (for the classical proposals their colour
+            evidence in its mask: the mean log-likelihood ratio of
+            :func:`~finepose.propose.classical.propose_regions`): the exemplars' grey HOG
             and silhouettes confuse objects of similar shape that colour tells apart, and colour
             alone confuses similar colours (measured on the 103 proposals of two or more candidates
             that cover an object, 100 synthetic LM-O images: the true object first for 55% with
@@ -123,6 +124,8 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
     from finepose.propose.classical import propose_regions
 
     camera.check_image(image, "image")
+    if pool is not None and (pool.library is not library or pool.models is not models):
+        raise FineposeError("the ProposalPool holds another library or models than find_objects was given")
     renderer = renderer or default_renderer()
     lib_ids = [o for o in library.object_ids if o in models]
     if not lib_ids:
@@ -241,11 +244,18 @@ class ProposalPool:
         self._pool = ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"), initializer=_pool_init,
                                          initargs=(library, dict(models)))
         self.processes = processes
+        self.library, self.models = library, models
 
     def map(self, image: np.ndarray, camera: Camera, plan: Sequence[tuple[Proposal, int]],
             opt: PipelineOptions) -> list[list[Estimate]]:
         """:func:`_estimate_proposal` of every (proposal, objects) pair of ``plan``, in its order."""
-        return list(self._pool.map(_pool_task, [(image, camera, p, n, opt) for p, n in plan]))
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            return list(self._pool.map(_pool_task, [(image, camera, p, n, opt) for p, n in plan]))
+        except BrokenProcessPool:
+            raise FineposeError("a proposal process died (out of memory, or no OpenGL context in it?); "
+                                "run with one process to see why") from None
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

@@ -474,7 +474,6 @@ def _metrics_block(rows: list[dict[str, Any]], image_width: int) -> dict[str, An
     return out
 
 
-
 def _median_time(rows: list[dict]) -> float | None:
     """Median time of the targets that got an estimate (None when none did)."""
     t = [r["time_s"] for r in rows if r["time_s"] > 0]
