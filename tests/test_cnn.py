@@ -329,7 +329,8 @@ def test_estimate_with_cnn_proposals(tiny_bop, tmp_path, scene, duck_ape_library
     lib = tmp_path / "lib.npz"
     duck_ape_library.save(lib)
     res = CliRunner().invoke(app, ["estimate", str(tmp_path / "scene.png"), "--library", str(lib), "--camera", str(tmp_path / "camera.json"),
-                                   "--out", str(tmp_path / "out"), "--models", str(lmo_root / "models"), "--proposals", "cnn", "--weights", str(w), "--min-score", "0"])
+                                   "--out", str(tmp_path / "out"), "--models", str(lmo_root / "models"), "--proposals", "cnn", "--weights", str(w), "--min-score", "0",
+                                   "--workers", "1"])
     assert res.exit_code == 0, res.output
     rec = json.loads((tmp_path / "out" / "scene" / "poses.json").read_text())
     assert {e["obj_id"] for e in rec.get("objects", rec.get("estimates", []))} <= {1, 9}

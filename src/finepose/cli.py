@@ -363,7 +363,7 @@ def estimate_cmd(
     weights: Optional[Path] = typer.Option(None, "--weights", help="CNN checkpoint for --proposals cnn (default: the shipped LM-O network)."),
     crf: bool = typer.Option(False, "--crf", help="Dense CRF on the CNN's masks."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda, for the CNN."),
-    workers: int = typer.Option(1, "--workers", help="Processes working on each image (2: both cores of a 2-core machine on one image)."),
+    workers: int = typer.Option(2, "--workers", help="Processes working on each image (1: this process alone)."),
 ) -> None:
     """Find the library's objects in images: identity, visible mask and 6-DoF pose of each."""
     from finepose.coarse.library import Library
