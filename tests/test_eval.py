@@ -48,6 +48,30 @@ class _OracleEstimator(Estimator):
         return [Estimate(g.obj_id, g.pose, score=0.5) for g in im.gt] + [Estimate(1, Pose.from_rotvec([0, 0, 0], [9e2, 9e2, 5e3]), score=0.1)]
 
 
+@register_estimator
+class _PooledOracleEstimator(_OracleEstimator):
+    """Test-only: the oracle, declaring that it can put several processes on one image."""
+
+    name = "_pooled_oracle"
+    processes_per_image = True
+
+    def __init__(self, models, processes=1, **kw):
+        super().__init__(models, **kw)
+        self.processes = int(processes)
+
+
+def test_full_tier_workers_go_to_each_image_when_the_estimator_can(lmo_dataset):
+    """--workers 2 with an estimator that takes ``processes``: the images in turn, each with both
+    processes, instead of two images at once; the same results."""
+    cfg = EvalConfig(dataset=str(lmo_dataset.root), estimator="_pooled_oracle", tier="full", limit=2,
+                     options={"dataset": str(lmo_dataset.root)})
+    serial = run_eval(cfg)
+    pooled = run_eval(cfg, workers=2)
+    assert pooled.summary["timing"]["processes_per_image"] == 2 and pooled.summary["timing"]["workers"] == 1
+    assert pooled.summary["options"]["processes"] == 2 and serial.summary["timing"]["processes_per_image"] == 1
+    assert _without_time(pooled.rows) == _without_time(serial.rows)
+
+
 def test_perturbation_is_exact():
     gt = Pose.from_rotvec([0.3, -0.2, 1.0], [50.0, -20.0, 900.0])
     for k in range(20):

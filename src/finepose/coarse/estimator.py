@@ -4,8 +4,8 @@ kept). In the ``full`` tier both run :func:`finepose.pipeline.find_objects` on t
 (``pipeline`` refines, ``nearest-exemplar`` does not); its settings are options
 (``--option per_object=3`` etc., see :class:`finepose.pipeline.PipelineOptions`); ``--option
 proposals=cnn [weights=W.pt] [crf=true]`` takes the CNN's region proposals instead of the classical ones;
-``--option processes=2`` works on each image with that many processes
-(:class:`finepose.pipeline.ProposalPool`; with ``--workers 1``, as the images then come one at a time)."""
+``--option processes=N`` works on each image with that many processes
+(:class:`finepose.pipeline.ProposalPool`), which ``finepose eval --workers N`` sets in the full tier."""
 
 from __future__ import annotations
 
@@ -37,6 +37,7 @@ class NearestExemplarEstimator(Estimator):
     tiers = ("box", "full")
     has_coarse = True
     refines = False
+    processes_per_image = True
 
     def __init__(self, models, library: str | None = None, views: str = "thesis", silhouette_weight: float = 0.0,
                  proposals: str = "classical", weights: str | None = None, crf: bool = False, processes: int = 1, **kw):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import time
 import traceback
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -349,6 +349,13 @@ def run_eval(
         raise FineposeError(f"estimator {cfg.estimator!r} supports tier {', '.join(cls.tiers)}, not {cfg.tier!r}")
     ds = BopDataset(cfg.dataset, cfg.split)
     jobs, source = select_jobs(ds, cfg.targets, cfg.limit)
+    per_image = 1
+    if scheduler is None and workers > 1 and cfg.tier == "full" and cls.processes_per_image and "processes" not in cfg.options:
+        # The estimator puts the processes on each image in turn (finepose.pipeline.ProposalPool)
+        # instead of on as many images at once: the same results, each image that many times
+        # sooner, the run about as fast (real LM-O, 2 processes: 151 s against 161 s).
+        cfg = replace(cfg, options={**cfg.options, "processes": workers})
+        per_image, workers = workers, 1
     t0 = time.perf_counter()
     if scheduler is None and workers <= 1:
         _state(cfg)  # fail early (bad options, unknown tier) before the first image
@@ -375,6 +382,7 @@ def run_eval(
     results = [r for o in outs for r in o["results"]]
     width = ds.image(outs[0]["scene_id"], outs[0]["im_id"]).camera.width
     summary = summarize(cfg, rows, outs, source, n_workers, wall, has_coarse=cls.has_coarse, image_width=width)
+    summary["timing"]["processes_per_image"] = per_image
     summary["failures"] = failures
     return EvalOutcome(cfg, rows, results, summary)
 

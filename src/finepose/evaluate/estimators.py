@@ -83,6 +83,8 @@ class Estimator:
     name: ClassVar[str] = ""
     tiers: ClassVar[tuple[str, ...]] = ()
     has_coarse: ClassVar[bool] = False
+    #: Takes a ``processes`` option for the full tier: that many processes on each image.
+    processes_per_image: ClassVar[bool] = False
 
     def __init__(self, models: Mapping[int, ObjectModel], **options: Any):
         self.models = dict(models)
