@@ -70,6 +70,11 @@ def test_full_tier_workers_go_to_each_image_when_the_estimator_can(lmo_dataset):
     assert pooled.summary["timing"]["processes_per_image"] == 2 and pooled.summary["timing"]["workers"] == 1
     assert pooled.summary["options"]["processes"] == 2 and serial.summary["timing"]["processes_per_image"] == 1
     assert _without_time(pooled.rows) == _without_time(serial.rows)
+    # Processes of its own on each image and Dask's workers do not go together: a clear error.
+    both = EvalConfig(dataset=str(lmo_dataset.root), estimator="_pooled_oracle", tier="full", limit=2,
+                      options={"dataset": str(lmo_dataset.root), "processes": "2"})
+    with pytest.raises(FineposeError, match="option processes"):
+        run_eval(both, workers=2)
 
 
 def test_perturbation_is_exact():

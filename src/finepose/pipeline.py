@@ -236,8 +236,9 @@ class ProposalPool:
         if processes < 2:
             raise FineposeError(f"a ProposalPool needs at least 2 processes, got {processes}")
         if mp.current_process().daemon:
-            raise FineposeError("cannot start proposal processes inside a daemon worker process "
-                                "(e.g. one of `finepose eval --workers N` with N > 1): use --workers 1")
+            raise FineposeError("cannot start proposal processes inside a daemon worker process (a Dask worker "
+                                "of `finepose eval`): leave out --option processes; in the full tier --workers N "
+                                "alone puts N processes on each image")
         for m in models.values():
             m.proxy()  # simplified once here, not in every process
         # Spawned, not forked: a forked child would inherit this process's GL context.

@@ -349,6 +349,10 @@ def run_eval(
         raise FineposeError(f"estimator {cfg.estimator!r} supports tier {', '.join(cls.tiers)}, not {cfg.tier!r}")
     ds = BopDataset(cfg.dataset, cfg.split)
     jobs, source = select_jobs(ds, cfg.targets, cfg.limit)
+    if (scheduler is not None or workers > 1) and str(cfg.options.get("processes", "1")).strip() not in ("1", "0"):
+        raise FineposeError("--option processes starts processes of its own on each image, which Dask's workers "
+                            "cannot: in the full tier --workers N alone puts N processes on each image, "
+                            "or use --workers 1 with it")
     per_image = 1
     if scheduler is None and workers > 1 and cfg.tier == "full" and cls.processes_per_image and "processes" not in cfg.options:
         # The estimator puts the processes on each image in turn (finepose.pipeline.ProposalPool)
