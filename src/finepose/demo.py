@@ -162,7 +162,7 @@ def run_demo(out_dir: str | Path, seed: int = 0, on_library: Callable[[int], Non
     instance masks, ``real_cnn.png`` and ``synthetic_cnn.png``); ``classical`` from colour
     superpixels and GrabCut. ``processes`` work on each image (see
     :class:`finepose.pipeline.ProposalPool`; 1: this process alone)."""
-    from finepose.pipeline import PipelineOptions, ProposalPool, find_objects
+    from finepose.pipeline import PipelineOptions, find_objects, proposal_pool
     from finepose.render.overlay import draw_overlay
     from finepose.render.renderer import default_renderer
 
@@ -190,8 +190,7 @@ def run_demo(out_dir: str | Path, seed: int = 0, on_library: Callable[[int], Non
     renderer = default_renderer()
     reports, images = [], {}
     opts = PipelineOptions()
-    pool = ProposalPool(library, models, processes) if processes > 1 else None
-    try:
+    with proposal_pool(library, models, processes) as pool:
         for name, image, camera, truths in (("real", real, cam, real_truth), ("synthetic", syn_image, syn_cam, syn_truth)):
             if on_scene is not None:
                 on_scene(name)
@@ -208,9 +207,6 @@ def run_demo(out_dir: str | Path, seed: int = 0, on_library: Callable[[int], Non
             reports.append(_report(name, image, camera, truths, ests, models, dt, f"{name}.png"))
             images[f"{name}.png"] = draw_overlay(renderer, camera, image, [(models[e.obj_id], e.pose) for e in ests])
             images[f"{name}_truth.png"] = draw_overlay(renderer, camera, image, [(models[o], p) for o, p, _ in truths])
-    finally:
-        if pool is not None:
-            pool.close()
     report = DemoReport(reports, cached, library_s, extra={"proposals": proposals})
     out_dir = Path(out_dir)
     with atomic_path(out_dir) as tmp:

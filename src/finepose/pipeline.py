@@ -5,9 +5,10 @@ depth order of what is left (who hides whom, and each object's visible mask)."""
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -268,6 +269,19 @@ class ProposalPool:
         self.close()
 
 
+@contextmanager
+def proposal_pool(library: Library, models: Mapping[int, ObjectModel], processes: int) -> Iterator[ProposalPool | None]:
+    """A :class:`ProposalPool` of ``processes`` for the ``with`` block, or None for one process
+    (``find_objects(pool=None)`` then works in this one)."""
+    if processes < 1:
+        raise FineposeError(f"processes must be at least 1, got {processes}")
+    if processes == 1:
+        yield None
+        return
+    with ProposalPool(library, models, processes) as pool:
+        yield pool
+
+
 _POOL_STATE: dict = {}
 
 
@@ -384,15 +398,8 @@ def estimate_images(
     out = Path(out)
     for path in images:  # every image readable and of the camera's size before any work
         _check_image_file(path, camera)
-    if processes < 1:
-        raise FineposeError(f"processes must be at least 1, got {processes}")
-    renderer = default_renderer()
-    pool = ProposalPool(library, models, processes) if processes > 1 else None
-    try:
-        return _estimate_images(images, camera, library, models, out, options, on_image, proposer, renderer, pool)
-    finally:
-        if pool is not None:
-            pool.close()
+    with proposal_pool(library, models, processes) as pool:
+        return _estimate_images(images, camera, library, models, out, options, on_image, proposer, default_renderer(), pool)
 
 
 def _estimate_images(images, camera, library, models, out, options, on_image, proposer, renderer, pool) -> list[ImageResult]:
