@@ -70,6 +70,10 @@ def test_full_tier_workers_go_to_each_image_when_the_estimator_can(lmo_dataset):
     assert pooled.summary["timing"]["processes_per_image"] == 2 and pooled.summary["timing"]["workers"] == 1
     assert pooled.summary["options"]["processes"] == 2 and serial.summary["timing"]["processes_per_image"] == 1
     assert _without_time(pooled.rows) == _without_time(serial.rows)
+    # Asked for as an option, the same count is reported.
+    asked = EvalConfig(dataset=str(lmo_dataset.root), estimator="_pooled_oracle", tier="full", limit=2,
+                       options={"dataset": str(lmo_dataset.root), "processes": "2"})
+    assert run_eval(asked).summary["timing"]["processes_per_image"] == 2
     # Processes of its own on each image and Dask's workers do not go together: a clear error.
     both = EvalConfig(dataset=str(lmo_dataset.root), estimator="_pooled_oracle", tier="full", limit=2,
                       options={"dataset": str(lmo_dataset.root), "processes": "2"})

@@ -20,7 +20,7 @@ from finepose.data.bop import BopDataset, BopImage, BopResult
 from finepose.errors import FineposeError
 from finepose.estimate import Estimate
 from finepose.evaluate import metrics as M
-from finepose.evaluate.estimators import TIERS, TargetInput, get_estimator_class
+from finepose.evaluate.estimators import TIERS, TargetInput, coerce_option, get_estimator_class
 from finepose.geometry.pose import Pose
 from finepose.geometry.projection import projected_box
 
@@ -349,17 +349,18 @@ def run_eval(
         raise FineposeError(f"estimator {cfg.estimator!r} supports tier {', '.join(cls.tiers)}, not {cfg.tier!r}")
     ds = BopDataset(cfg.dataset, cfg.split)
     jobs, source = select_jobs(ds, cfg.targets, cfg.limit)
-    if (scheduler is not None or workers > 1) and str(cfg.options.get("processes", "1")).strip() not in ("1", "0"):
+    if (scheduler is not None or workers > 1) and str(cfg.options.get("processes", "1")).strip() != "1":
         raise FineposeError("--option processes starts processes of its own on each image, which Dask's workers "
                             "cannot: in the full tier --workers N alone puts N processes on each image, "
                             "or use --workers 1 with it")
-    per_image = 1
     if scheduler is None and workers > 1 and cfg.tier == "full" and cls.processes_per_image and "processes" not in cfg.options:
         # The estimator puts the processes on each image in turn (finepose.pipeline.ProposalPool)
         # instead of on as many images at once: the same results, each image that many times
         # sooner, the run about as fast (real LM-O, 2 processes: 151 s against 161 s).
         cfg = replace(cfg, options={**cfg.options, "processes": workers})
-        per_image, workers = workers, 1
+        workers = 1
+    # What the estimator was given, however it was asked for (--workers, or --option processes).
+    per_image = coerce_option("processes", cfg.options.get("processes", 1), 1) if cls.processes_per_image and cfg.tier == "full" else 1
     t0 = time.perf_counter()
     if scheduler is None and workers <= 1:
         _state(cfg)  # fail early (bad options, unknown tier) before the first image
@@ -486,10 +487,10 @@ def _metrics_block(rows: list[dict[str, Any]], image_width: int) -> dict[str, An
     return out
 
 
-def _median_time(rows: list[dict]) -> float | None:
-    """Median time of the targets that got an estimate (None when none did)."""
-    t = [r["time_s"] for r in rows if r["time_s"] > 0]
-    return float(np.median(t)) if t else None
+def _target_times(rows: list[dict]) -> list[float]:
+    """Times of the targets that got an estimate: those nothing was matched to (full tier) took
+    no time of their own."""
+    return [r["time_s"] for r in rows if r["time_s"] > 0]
 
 
 def summarize(cfg: EvalConfig, rows, outs, source: str, n_workers: int, wall_s: float, has_coarse: bool,
@@ -513,11 +514,11 @@ def summarize(cfg: EvalConfig, rows, outs, source: str, n_workers: int, wall_s: 
     for obj_id in sorted({r["obj_id"] for r in counted}):
         sub = [r for r in counted if r["obj_id"] == obj_id]
         block = _metrics_block(sub, width)
+        sub_times = _target_times(sub)
         per_obj[str(obj_id)] = {"n_targets": len(sub), **{k: block[k] for k in (
             "ar_mssd", "ar_mspd", "recall_adds_0.1d", "rot_err_deg_median", "trans_err_mm_median", "within_6deg")},
-            "time_s_median": _median_time(sub)}
-    # Targets nothing was matched to (full tier) took no time of their own: left out of the times.
-    times = [r["time_s"] for r in rows if r["time_s"] > 0]
+            "time_s_median": float(np.median(sub_times)) if sub_times else None}
+    times = _target_times(rows)
     img_times = [o["image_time_s"] for o in outs if not o["error"]]
     return {
         "dataset": str(cfg.dataset), "split": cfg.split, "estimator": cfg.estimator, "tier": cfg.tier,
