@@ -70,3 +70,20 @@ def test_symmetries_command_updates_models_info(tmp_path, cylinder_model, box_mo
     r = subprocess.run([sys.executable, "-m", "finepose.cli", "models", "symmetries", str(tmp_path / "nothing")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "--out" in r.stderr
+
+
+@pytest.mark.parametrize("detect", [True, False])
+def test_synth_writes_the_detected_symmetries_of_bare_meshes(tmp_path, box_model, detect):
+    # A folder of meshes has no models_info.json: the synthetic dataset's carries the box's half
+    # turns, so that its evaluation does not count a turned box as wrong.
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    trimesh.Trimesh(box_model.vertices, box_model.faces, process=False).export(meshes / "box.ply")
+    out = tmp_path / "ds"
+    r = subprocess.run([sys.executable, "-m", "finepose.cli", "synth", "--models", str(meshes), "--out", str(out),
+                        "--scenes", "1", "--images-per-scene", "1", "--objects", "1-1", "--distractors", "0-0",
+                        "--width", "160", "--height", "120"] + ([] if detect else ["--no-detect-symmetries"]),
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    info = json.loads((out / "models" / "models_info.json").read_text())
+    assert len(info["1"].get("symmetries_discrete", [])) == (3 if detect else 0)

@@ -425,10 +425,16 @@ def synth_cmd(
     split: str = typer.Option("test", "--split", help="Split folder to write."),
     seed: int = typer.Option(0, "--seed", help="Random seed: the same seed gives the same dataset."),
     rest: str = typer.Option("stable", "--rest", help="stable: objects lie in any stable pose; upright: they stand on their model z axis."),
+    detect_symmetries: bool = typer.Option(
+        True, "--detect-symmetries/--no-detect-symmetries",
+        help="Models that list no symmetries get those of their geometry in the dataset's models_info.json "
+             "(as `finepose models symmetries`), so that its evaluation is symmetry-aware."),
 ) -> None:
     """Generate synthetic tabletop scenes of the models as a BOP dataset (rgb, depth, masks, gt)."""
     from finepose.data.synth import SynthConfig, generate
     from finepose.models import load_models
+    from finepose.models.articulated import ArticulatedModel
+    from finepose.models.symmetry_detect import detect_symmetries as detect
     from finepose.render.renderer import default_renderer
 
     cfg = SynthConfig(
@@ -437,6 +443,12 @@ def synth_cmd(
     )
     ms = load_models(models, scale=scale)
     with _progress() as prog:
+        bare = [m for m in ms.values() if detect_symmetries and not isinstance(m, ArticulatedModel) and not m.has_symmetry]
+        task = prog.add_task("symmetries", total=len(bare))
+        for m in bare:
+            rep = detect(m)
+            m.symmetries_discrete, m.symmetries_continuous = rep.discrete, rep.continuous
+            prog.advance(task)
         task = prog.add_task("synth", total=scenes * images_per_scene)
         generate(ms, out, cfg, default_renderer(), on_image=lambda: prog.advance(task))
     out_console.print(f"wrote {out}: {len(ms)} models, {scenes} scenes x {images_per_scene} images")

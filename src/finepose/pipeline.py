@@ -167,6 +167,22 @@ def _plan(proposals: Sequence[Proposal], models, opt: PipelineOptions) -> list[t
     return plan
 
 
+def rank_candidates(p: Proposal, image: np.ndarray, camera: Camera, library: Library, models: Mapping[int, ObjectModel],
+                    opt: PipelineOptions) -> tuple[list[int], list]:
+    """A proposal's candidate objects (those with models) best first, by their best coarse
+    hypothesis's score plus ``opt.colour_weight`` x their score in the proposal, and the coarse
+    hypotheses (best first, ``opt.top_k`` x the number of candidates) they were ranked by."""
+    from finepose.coarse.identify import coarse_hypotheses
+
+    cands = [o for o in p.obj_ids if o in models]
+    hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=opt.top_k * len(cands), mask=p.mask)
+    best: dict[int, float] = {}
+    for h in hyps:
+        best.setdefault(h.obj_id, h.score)  # best first
+    colour = dict(p.candidates)
+    return sorted(best, key=lambda o: -(best[o] + opt.colour_weight * colour.get(o, 0.0))), hyps
+
+
 def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, models, opt: PipelineOptions,
                        renderer) -> list[Estimate]:
     """One proposal's estimates: its candidate objects ranked by their best coarse hypothesis
@@ -175,16 +191,9 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
     ``top_k`` x (number of candidates) best hypotheses are ranked: the coarse scores filter, colour
     orders what passes. Candidates without colours share one evidence map, so shape alone tells
     them apart."""
-    from finepose.coarse.identify import coarse_hypotheses
     from finepose.fine.refine import refine, shading_agreement, silhouette_iou
 
-    cands = [o for o in p.obj_ids if o in models]
-    hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=opt.top_k * len(cands), mask=p.mask)
-    best: dict[int, float] = {}
-    for h in hyps:
-        best.setdefault(h.obj_id, h.score)  # best first
-    colour = dict(p.candidates)
-    ranked = sorted(best, key=lambda o: -(best[o] + opt.colour_weight * colour.get(o, 0.0)))
+    ranked, hyps = rank_candidates(p, image, camera, library, models, opt)
     out: list[Estimate] = []
     for o in ranked[:n_objects]:
         mine = [h for h in hyps if h.obj_id == o][: opt.top_k]
