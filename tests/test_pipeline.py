@@ -57,6 +57,27 @@ def test_colour_evidence_weighs_in_the_choice_among_candidates(scene, duck_ape_l
     assert chosen({9: 3.0, 1: -3.0}, 4.0) == 9
 
 
+def test_prescreen_keeps_the_hypothesis_whose_inner_edges_agree(scene, lmo_models, renderer):
+    """Three hypotheses of the duck, two turned 25 deg out of the image plane and scored higher by
+    the exemplars: the gradient agreement lifts the true pose to the top, the score alone does not."""
+    from finepose.coarse.identify import Hypothesis
+    from finepose.geometry import Pose
+    from finepose.pipeline import prescreen_hypotheses
+    from scipy.spatial.transform import Rotation
+
+    image, cam, truths, masks = scene
+    true = truths[9]
+    turned = [Pose(Rotation.from_euler(ax, 25, degrees=True).as_matrix() @ true.R, true.t) for ax in ("x", "y")]
+    hyps = [Hypothesis(9, 0, 0.0, 2.0, turned[0]), Hypothesis(9, 1, 0.0, 1.5, turned[1]), Hypothesis(9, 2, 0.0, 0.0, true)]
+    box = mask_box(masks[9])
+    model = lmo_models[9].proxy()
+    (best,) = prescreen_hypotheses(hyps, image, cam, model, box, 1, gradient_weight=2.0, renderer=renderer)
+    assert best is hyps[2]
+    (best,) = prescreen_hypotheses(hyps, image, cam, model, box, 1, gradient_weight=0.0, renderer=renderer)
+    assert best is hyps[0]
+    assert prescreen_hypotheses(hyps, image, cam, model, box, 2, renderer=renderer)[0] is hyps[2]
+
+
 def test_a_proposal_pool_gives_the_same_estimates(found, scene, duck_ape_library, lmo_models, renderer):
     """Two processes working on the image's proposals find exactly what one process finds."""
     from finepose.pipeline import ProposalPool

@@ -42,8 +42,19 @@ class PipelineOptions:
             full tier with 4 against 0: synthetic LM-O AR_MSPD 0.534 -> 0.552, identification
             0.705 -> 0.739; real LM-O 0.116 either way, recall 0.205 -> 0.208; synthetic YCB,
             whose plain objects share one evidence map, 0.177 -> 0.171).
-        top_k: coarse hypotheses (exemplar, roll) per (proposal, object), ordered by the IoU of
-            their rendered silhouette with the proposal's mask, all starts of its refinement.
+        top_k: coarse hypotheses (exemplar, roll) per (proposal, object) that start its
+            refinement (each aligned briefly, the best finished).
+        prescreen: the starts are the best ``top_k`` of this many coarse hypotheses by their
+            coarse score plus ``prescreen_gradient_weight`` x how well the image's gradients run
+            the way those of the model rendered at the hypothesis do (both z-scored over the
+            hypotheses; :func:`~finepose.fine.refine.gradient_agreement`, 3-5 ms each); 0: the
+            best ``top_k`` by the coarse score. From a start within 20 deg the refinement nearly
+            always ends within 6 deg, from one further off rarely, and the exemplars' HOG ranks a
+            view within 20 deg of the truth among its best 3 for 50% of the synthetic LM-O targets
+            that have a proposal; the prescreen of 5 for 54%, of 8 for 56% (6 starts by the coarse
+            score alone: 58%, at twice the refinement time). Full tier: see the README.
+        prescreen_gradient_weight: see ``prescreen`` (of 8 hypotheses, weight 1: 55.6% as above,
+            2: 56.2%).
         max_refine: at most this many (proposal, object) pairs are refined per image, the
             strongest proposals first (bounds the time per image).
         max_iterations: LM-ICP iterations per refinement.
@@ -75,6 +86,8 @@ class PipelineOptions:
     candidates: int = 1
     colour_weight: float = 4.0
     top_k: int = 3
+    prescreen: int = 5
+    prescreen_gradient_weight: float = 2.0
     max_refine: int = 8
     max_iterations: int = 15
     screen_iterations: int = 8
@@ -170,17 +183,39 @@ def _plan(proposals: Sequence[Proposal], models, opt: PipelineOptions) -> list[t
 def rank_candidates(p: Proposal, image: np.ndarray, camera: Camera, library: Library, models: Mapping[int, ObjectModel],
                     opt: PipelineOptions) -> tuple[list[int], list]:
     """A proposal's candidate objects (those with models) best first, by their best coarse
-    hypothesis's score plus ``opt.colour_weight`` x their score in the proposal, and the coarse
-    hypotheses (best first, ``opt.top_k`` x the number of candidates) they were ranked by."""
+    hypothesis's score plus ``opt.colour_weight`` x their score in the proposal (among the best
+    ``opt.top_k`` x the number of candidates hypotheses), and the coarse hypotheses (best first,
+    ``max(opt.top_k, opt.prescreen)`` x the number of candidates)."""
     from finepose.coarse.identify import coarse_hypotheses
 
     cands = [o for o in p.obj_ids if o in models]
-    hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=opt.top_k * len(cands), mask=p.mask)
+    hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=max(opt.top_k, opt.prescreen) * len(cands),
+                             mask=p.mask)
     best: dict[int, float] = {}
-    for h in hyps:
+    for h in hyps[: opt.top_k * len(cands)]:  # the ranking's filter, whatever the prescreen's pool
         best.setdefault(h.obj_id, h.score)  # best first
     colour = dict(p.candidates)
     return sorted(best, key=lambda o: -(best[o] + opt.colour_weight * colour.get(o, 0.0))), hyps
+
+
+def prescreen_hypotheses(hyps: Sequence, image: np.ndarray, camera: Camera, model: ObjectModel,
+                         box: Sequence[float], keep: int, gradient_weight: float = 2.0,
+                         renderer: Renderer | None = None) -> list:
+    """The ``keep`` best of coarse hypotheses ``hyps`` (of ``model``, for the region ``box`` x, y,
+    w, h of ``image``) by their score plus ``gradient_weight`` x the agreement of the image's
+    gradients with those of the model rendered at their pose (both z-scored over ``hyps``): the
+    exemplars' coarse HOG misses the inner edges that tell close views apart."""
+    from finepose.coarse.identify import _zscore
+    from finepose.fine.evidence import EdgeMap
+    from finepose.fine.refine import gradient_agreement
+
+    renderer = renderer or default_renderer()
+    x, y, w, h = (float(v) for v in box)
+    m = 0.5 * max(w, h)  # the hypotheses' silhouettes fill the box, turned about its centre
+    edges = EdgeMap(image, window=(int(x - m), int(y - m), int(x + w + m), int(y + h + m)))
+    grad = np.array([gradient_agreement(renderer, camera, model, hyp.pose, edges) for hyp in hyps])
+    score = _zscore(np.array([hyp.score for hyp in hyps])) + gradient_weight * _zscore(grad)
+    return [hyps[i] for i in np.argsort(-score, kind="stable")[:keep]]
 
 
 def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, models, opt: PipelineOptions,
@@ -196,14 +231,18 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
     ranked, hyps = rank_candidates(p, image, camera, library, models, opt)
     out: list[Estimate] = []
     for o in ranked[:n_objects]:
-        mine = [h for h in hyps if h.obj_id == o][: opt.top_k]
+        mine = [h for h in hyps if h.obj_id == o]
         if not opt.refine:
             h = mine[0]
             out.append(Estimate(o, h.pose, score=p.score, coarse_pose=h.pose, box=p.box,
                                 extra={"proposal_score": p.score, "exemplar": h.exemplar, "roll_deg": h.roll_deg}))
             continue
         proxy = models[o].proxy()
-        screened = sorted(mine, key=lambda h: -silhouette_iou(renderer, camera, proxy, h.pose, p.mask))
+        if len(mine) > opt.top_k and opt.prescreen > opt.top_k:
+            screened = prescreen_hypotheses(mine[: opt.prescreen], image, camera, proxy, p.box, opt.top_k,
+                                            opt.prescreen_gradient_weight, renderer)
+        else:
+            screened = sorted(mine[: opt.top_k], key=lambda h: -silhouette_iou(renderer, camera, proxy, h.pose, p.mask))
         # No box: refine's box term wants the object's exact box, which a proposal's is not
         # (measured on synthetic scenes: with the proposal box widened by 15%, 29% of good coarse
         # poses ended within 6 deg; without a box, all of them). Every hypothesis is a start of one

@@ -160,7 +160,7 @@ class Renderer:
             "full": self.ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER.replace("#version 330", "#version 330\n#define FULL", 1)),
         }
         self._meshes: dict[int, tuple[weakref.ref, _GpuMesh]] = {}
-        self._fbos: dict[tuple[int, int, str], object] = {}
+        self._fbos: dict[str, object] = {}
 
     # ---------------------------------------------------------------- resources
     def _mesh(self, model: ObjectModel) -> _GpuMesh:
@@ -175,22 +175,25 @@ class Renderer:
         return mesh
 
     def _fbo(self, width: int, height: int, kind: str):
-        key = (width, height, kind)
-        fbo = self._fbos.get(key)
-        if fbo is None:
-            if len(self._fbos) > 8:  # many window sizes: keep memory bounded
-                for old in self._fbos.values():
-                    for a in old.color_attachments:
-                        a.release()
-                    old.depth_attachment.release()
-                    old.release()
-                self._fbos.clear()
+        """A framebuffer of ``kind`` at least ``width`` x ``height``: one per kind, grown (in steps of
+        256 px) when a frame needs more and otherwise reused, the frame drawn in its lower-left
+        corner. Windows differ in size from render to render, and a framebuffer made for each
+        costs more than drawing the window (measured: a colour window 4.7 ms against 1.9 ms)."""
+        fbo = self._fbos.get(kind)
+        if fbo is None or fbo.size[0] < width or fbo.size[1] < height:
+            old = (0, 0) if fbo is None else fbo.size
+            size = tuple(max(o, -(-n // 256) * 256) for o, n in zip(old, (width, height)))
+            if fbo is not None:
+                for a in fbo.color_attachments:
+                    a.release()
+                fbo.depth_attachment.release()
+                fbo.release()
             ctx = self.ctx
-            color = [ctx.texture((width, height), 2, dtype="f4")]
+            color = [ctx.texture(size, 2, dtype="f4")]
             if kind == "full":
-                color += [ctx.texture((width, height), 4, dtype="f4"), ctx.texture((width, height), 4, dtype="f1")]
-            fbo = ctx.framebuffer(color_attachments=color, depth_attachment=ctx.depth_renderbuffer((width, height)))
-            self._fbos[key] = fbo
+                color += [ctx.texture(size, 4, dtype="f4"), ctx.texture(size, 4, dtype="f1")]
+            fbo = ctx.framebuffer(color_attachments=color, depth_attachment=ctx.depth_renderbuffer(size))
+            self._fbos[kind] = fbo
         return fbo
 
     def forget(self, model: ObjectModel) -> None:
@@ -255,10 +258,11 @@ class Renderer:
         fbo = self._fbo(camera.width, camera.height, kind)
         fbo.use()
         ctx = self.ctx
-        ctx.viewport = (0, 0, camera.width, camera.height)
+        view = (0, 0, camera.width, camera.height)
+        ctx.viewport = view
         ctx.enable(ctx.DEPTH_TEST)
         ctx.disable(ctx.CULL_FACE)
-        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=view)
         prog["K"].write(np.asarray(camera.K, dtype=np.float32).T.tobytes())  # GLSL mat3 is column-major
         prog["size"].value = (float(camera.width), float(camera.height))
         prog["near_far"].value = self.near_far
@@ -281,15 +285,15 @@ class Renderer:
             mesh.vao(ctx, kind, prog).render()
 
         h, w = camera.height, camera.width
-        di = np.frombuffer(fbo.read(attachment=0, components=2, dtype="f4"), dtype=np.float32).reshape(h, w, 2)
+        di = np.frombuffer(fbo.read(viewport=view, attachment=0, components=2, dtype="f4"), dtype=np.float32).reshape(h, w, 2)
         depth = np.ascontiguousarray(di[..., 0])
         mask = di[..., 1].astype(np.int32)
         out = RenderResult(mask=mask, depth=depth)
         if normals:
-            nb = np.frombuffer(fbo.read(attachment=1, components=4, dtype="f4"), dtype=np.float32).reshape(h, w, 4)
+            nb = np.frombuffer(fbo.read(viewport=view, attachment=1, components=4, dtype="f4"), dtype=np.float32).reshape(h, w, 4)
             out.normals = np.ascontiguousarray(nb[..., :3])
         if rgb:
-            cb = np.frombuffer(fbo.read(attachment=2, components=4, dtype="f1"), dtype=np.uint8).reshape(h, w, 4)
+            cb = np.frombuffer(fbo.read(viewport=view, attachment=2, components=4, dtype="f1"), dtype=np.uint8).reshape(h, w, 4)
             out.rgb = np.ascontiguousarray(cb[..., :3])
         return out
 
