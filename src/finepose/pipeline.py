@@ -222,7 +222,7 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
                        renderer) -> list[Estimate]:
     """One proposal's estimates: its candidate objects ranked by their best coarse hypothesis
     (appearance and silhouette) plus ``colour_weight`` x their colour evidence, the best
-    ``n_objects`` refined from their ``top_k`` hypotheses. Only candidates among the proposal's
+    ``n_objects`` refined from ``top_k`` starts (see ``prescreen``). Only candidates among the proposal's
     ``top_k`` x (number of candidates) best hypotheses are ranked: the coarse scores filter, colour
     orders what passes. Candidates without colours share one evidence map, so shape alone tells
     them apart."""

@@ -177,8 +177,9 @@ class Renderer:
     def _fbo(self, width: int, height: int, kind: str):
         """A framebuffer of ``kind`` at least ``width`` x ``height``: one per kind, grown (in steps of
         256 px) when a frame needs more and otherwise reused, the frame drawn in its lower-left
-        corner. Windows differ in size from render to render, and a framebuffer made for each
-        costs more than drawing the window (measured: a colour window 4.7 ms against 1.9 ms)."""
+        corner. Windows differ in size from render to render, and making a framebuffer for each
+        cost a good part of drawing it (measured: colour windows of varying size 3.0 -> 2.4 ms,
+        the same pixels)."""
         fbo = self._fbos.get(kind)
         if fbo is None or fbo.size[0] < width or fbo.size[1] < height:
             old = (0, 0) if fbo is None else fbo.size
