@@ -434,7 +434,7 @@ def synth_cmd(
     from finepose.data.synth import SynthConfig, generate
     from finepose.models import load_models
     from finepose.models.articulated import ArticulatedModel
-    from finepose.models.symmetry_detect import detect_symmetries as detect
+    from finepose.models.symmetry_detect import with_detected_symmetries
     from finepose.render.renderer import default_renderer
 
     cfg = SynthConfig(
@@ -443,11 +443,10 @@ def synth_cmd(
     )
     ms = load_models(models, scale=scale)
     with _progress() as prog:
-        bare = [m for m in ms.values() if detect_symmetries and not isinstance(m, ArticulatedModel) and not m.has_symmetry]
+        bare = [k for k, m in ms.items() if detect_symmetries and not isinstance(m, ArticulatedModel) and not m.has_symmetry]
         task = prog.add_task("symmetries", total=len(bare))
-        for m in bare:
-            rep = detect(m)
-            m.symmetries_discrete, m.symmetries_continuous = rep.discrete, rep.continuous
+        for k in bare:
+            ms[k] = with_detected_symmetries(ms[k])
             prog.advance(task)
         task = prog.add_task("synth", total=scenes * images_per_scene)
         generate(ms, out, cfg, default_renderer(), on_image=lambda: prog.advance(task))

@@ -85,3 +85,14 @@ def detect_symmetries(model: ObjectModel, tol_frac: float = 0.025, n_samples: in
                     discrete.append(np.round(T, 6))
                 break  # the highest order that fits; its turns are all listed
     return SymmetryReport(continuous=continuous, discrete=discrete, errors=errors)
+
+
+def with_detected_symmetries(model: ObjectModel, tol_frac: float = 0.025) -> ObjectModel:
+    """``model`` itself if it lists symmetries, else a copy carrying those :func:`detect_symmetries`
+    finds (none found: a copy without any)."""
+    import dataclasses
+
+    if model.has_symmetry:
+        return model
+    rep = detect_symmetries(model, tol_frac=tol_frac)
+    return dataclasses.replace(model, symmetries_discrete=rep.discrete, symmetries_continuous=rep.continuous)

@@ -185,10 +185,7 @@ class Renderer:
             old = (0, 0) if fbo is None else fbo.size
             size = tuple(max(o, -(-n // 256) * 256) for o, n in zip(old, (width, height)))
             if fbo is not None:
-                for a in fbo.color_attachments:
-                    a.release()
-                fbo.depth_attachment.release()
-                fbo.release()
+                _release_framebuffer(fbo)
             ctx = self.ctx
             color = [ctx.texture(size, 2, dtype="f4")]
             if kind == "full":
@@ -211,7 +208,7 @@ class Renderer:
             mesh.release()
         self._meshes.clear()
         for fbo in self._fbos.values():
-            fbo.release()
+            _release_framebuffer(fbo)
         self._fbos.clear()
 
     # ---------------------------------------------------------------- drawing
@@ -331,6 +328,14 @@ class Renderer:
     def render_depth(self, camera: Camera, model: ObjectModel, pose: Pose) -> np.ndarray:
         """Depth (H, W) in mm of one model, 0 where it is absent."""
         return self.render(camera, [(model, pose)]).depth
+
+
+def _release_framebuffer(fbo) -> None:
+    """Free a framebuffer and its attachments (releasing the framebuffer alone keeps them)."""
+    for a in fbo.color_attachments:
+        a.release()
+    fbo.depth_attachment.release()
+    fbo.release()
 
 
 def silhouette_window(
