@@ -119,3 +119,52 @@ def test_masked_query_on_clutter(renderer, camera, lmo_models, small_library):
     assert np.logical_and(seg, true).sum() / np.logical_or(seg, true).sum() > 0.7
     with_mask = coarse_hypotheses(small_library, image, camera, box, obj_ids=[obj], top_k=1, mask=true)[0]
     assert M.rotation_error_deg(with_mask.pose.R, truth.R) < 15.0
+
+
+def test_hog_features_match_scikit_image():
+    """The stacked HOG is scikit-image's HOG (the library's exemplars and old files rely on it)."""
+    import cv2
+    from skimage.feature import hog
+
+    from finepose.coarse import hog_features
+
+    rng = np.random.default_rng(0)
+    disc = np.zeros((64, 64), np.uint8)
+    cv2.circle(disc, (30, 33), 21, 255, -1)  # horizontal leftward gradients: the 180 deg wrap
+    crops = [rng.integers(0, 256, (64, 64), dtype=np.uint8) for _ in range(6)] + [disc, np.zeros((64, 64), np.uint8)]
+    stacked = hog_features(np.stack(crops))
+    for crop, got in zip(crops, stacked):
+        want = hog(crop, orientations=9, pixels_per_cell=(8, 8), cells_per_block=(2, 2), block_norm="L2-Hys")
+        np.testing.assert_allclose(got, want, atol=1e-6)
+        np.testing.assert_array_equal(hog_features(crop), got)
+    odd = rng.integers(0, 256, (67, 61), dtype=np.uint8)  # partial cells are left out
+    np.testing.assert_allclose(hog_features(odd), hog(odd, 9, (8, 8), (2, 2), "L2-Hys"), atol=1e-6)
+
+
+def test_box_search_finds_the_hidden_part(renderer, camera, lmo_models, small_library):
+    """An object whose top fifth is hidden: its visible box is too small for the exemplars, and
+    the best hypothesis in it is a wrong view; searching the boxes around it finds the whole
+    object's box, the view and the depth."""
+    from finepose.coarse.identify import box_variants
+    from finepose.propose.proposal import mask_box
+
+    box = (100.0, 50.0, 80.0, 40.0)
+    variants = box_variants(box)
+    assert len(variants) == 9 and variants[0] == box
+    assert (80.0, 50.0, 100.0, 40.0) in variants and (100.0, 50.0, 72.0, 40.0) in variants  # left side out, right in
+    good = {False: 0, True: 0}
+    for e in (0, 57, 114, 171, 228):
+        obj = int(small_library.obj_ids[e])
+        vp = Viewpoint(float(small_library.azimuth_deg[e]), float(small_library.elevation_deg[e]), 0.0, 700.0)
+        truth = viewpoint_to_pose(vp, ray=camera.pixel_rays([[330.0, 230.0]])[0])
+        res = renderer.render(camera, [(lmo_models[obj], truth)], rgb=True, ambient=0.45)
+        x, y, w, h = mask_box(res.mask > 0)
+        visible = (res.mask > 0) & (np.arange(480)[:, None] >= y + 0.2 * h)
+        image = res.rgb.copy()
+        image[(res.mask > 0) & ~visible] = 128  # the occluder
+        for search in (False, True):
+            best = coarse_hypotheses(small_library, image, camera, mask_box(visible), obj_ids=[obj], top_k=1,
+                                     mask=visible, box_search=search)[0]
+            good[search] += bool(abs(best.pose.t[2] - truth.t[2]) < 0.05 * truth.t[2]
+                                 and M.rotation_error_deg(best.pose.R, truth.R) < 20.0)
+    assert good[True] >= 4 and good[False] <= 2, good

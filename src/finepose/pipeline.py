@@ -53,6 +53,10 @@ class PipelineOptions:
             view within 20 deg of the truth among its best 3 for 50% of the synthetic LM-O targets
             that have a proposal; the prescreen of 5 for 54%, of 8 for 56% (6 starts by the coarse
             score alone: 58%, at twice the refinement time). Full tier: see the README.
+        box_search: the coarse hypotheses are sought in the proposal's box and in boxes with one
+            side moved out or in (:func:`~finepose.coarse.identify.coarse_hypotheses`): a
+            proposal's mask often misses a hidden part of the object or takes in a bit of a
+            neighbour. Full tier: see the README.
         prescreen_gradient_weight: see ``prescreen`` (of 8 hypotheses, weight 1: 55.6% as above,
             2: 56.2%).
         max_refine: at most this many (proposal, object) pairs are refined per image, the
@@ -88,6 +92,7 @@ class PipelineOptions:
     top_k: int = 3
     prescreen: int = 5
     prescreen_gradient_weight: float = 2.0
+    box_search: bool = True
     max_refine: int = 8
     max_iterations: int = 15
     screen_iterations: int = 8
@@ -190,7 +195,7 @@ def rank_candidates(p: Proposal, image: np.ndarray, camera: Camera, library: Lib
 
     cands = [o for o in p.obj_ids if o in models]
     hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=max(opt.top_k, opt.prescreen) * len(cands),
-                             mask=p.mask)
+                             mask=p.mask, box_search=opt.box_search)
     best: dict[int, float] = {}
     for h in hyps[: opt.top_k * len(cands)]:  # the ranking's filter, whatever the prescreen's pool
         best.setdefault(h.obj_id, h.score)  # best first

@@ -81,6 +81,18 @@ def _zscore(x: np.ndarray) -> np.ndarray:
     return (x - x.mean()) / (x.std() + 1e-9)
 
 
+def box_variants(box: Sequence[float], grow: float = 0.25, shrink: float = 0.1) -> list[tuple[float, float, float, float]]:
+    """The region ``box`` (x, y, w, h) and the boxes with one side pushed out by ``grow`` or pulled
+    in by ``shrink`` of the box's extent that way (9 in all, the box itself first): a proposal's
+    mask may miss a part of the object that something hides or take in a bit of a neighbour, and
+    the exemplars must fill the object's whole box."""
+    x, y, w, h = (float(v) for v in box)
+    out = [(x, y, w, h)]
+    for f in (grow, -shrink):
+        out += [(x - f * w, y, w * (1 + f), h), (x, y, w * (1 + f), h), (x, y - f * h, w, h * (1 + f)), (x, y, w, h * (1 + f))]
+    return out
+
+
 def coarse_hypotheses(
     library: Library,
     image: np.ndarray,
@@ -94,6 +106,7 @@ def coarse_hypotheses(
     iou_weight: float = 1.5,
     appearance_weight: float = 1.0,
     min_separation_deg: float = 20.0,
+    box_search: bool = False,
 ) -> list[Hypothesis]:
     """Score the region ``box`` of ``image`` against the exemplars (of ``obj_ids``, default all) at
     every roll (``rolls_deg``, default :func:`library_rolls`), best first. A roll is tried by turning
@@ -107,55 +120,65 @@ def coarse_hypotheses(
     ``min_separation_deg`` of a better one are left out, so that the few returned cover
     different explanations rather than neighbouring views of one. (Defaults measured on LM-O, box tier with the
     GrabCut mask of :func:`segment_in_box`: a hypothesis within 30 deg among the best 3 for 59% of
-    targets, against 48% with appearance and silhouette HOG alone.)"""
+    targets, against 48% with appearance and silhouette HOG alone.)
+
+    ``box_search``: the object may fill a box other than ``box`` (see :func:`box_variants`): every
+    variant is scored, z-scored together, and each hypothesis's pose fills its own box. (Measured
+    on 50 synthetic LM-O images, the 157 objects with a proposal of mask IoU >= 0.5: a hypothesis
+    within 20 deg of the truth first for 44% -> 54%, among the best 3 for 54% -> 69%, as with the
+    true visible box, 69%.)"""
     import cv2
 
     from finepose.coarse.library import SIL_PX
 
     rolls = library_rolls(library) if rolls_deg is None else tuple(float(r) for r in rolls_deg)
-    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
-    if mask is not None:
-        gray = np.where(mask, gray, 0).astype(np.uint8)
-        m8 = mask.astype(np.uint8) * 255
-        sil_crop = square_crop(m8, tuple(box), library.crop_px)
-        sil_small = square_crop(m8, tuple(box), SIL_PX)
-    crop = square_crop(gray, tuple(box), library.crop_px)
     allowed = np.ones(len(library), bool) if obj_ids is None else np.isin(library.obj_ids, list(obj_ids))
     idx = np.nonzero(allowed)[0]
     if len(idx) == 0:
         return []
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    m8 = None
+    if mask is not None:
+        gray = np.where(mask, gray, 0).astype(np.uint8)
+        m8 = mask.astype(np.uint8) * 255
     W, b = library.lda_w[idx], library.lda_b[idx]
     S = library.hog_sil[idx]
     S = S / np.maximum(np.linalg.norm(S, axis=1, keepdims=True), 1e-9)
     X = library.silhouettes[idx].astype(np.float32)
     X_area = X.sum(axis=1)
-    centre = (library.crop_px / 2.0, library.crop_px / 2.0)
-    centre_s = (SIL_PX / 2.0, SIL_PX / 2.0)
-    app, sil, iou = [], [], []
-    for roll in rolls:
-        # Content turned by +roll (x towards y) is undone by turning it back: cv2's positive angle.
-        M = cv2.getRotationMatrix2D(centre, float(roll), 1.0)
-        app.append(W @ hog_features(cv2.warpAffine(crop, M, (library.crop_px, library.crop_px), flags=cv2.INTER_LINEAR)) + b)
-        if mask is not None:
-            if silhouette_weight:
-                st = hog_features(cv2.warpAffine(sil_crop, M, (library.crop_px, library.crop_px), flags=cv2.INTER_LINEAR))
-                sil.append(S @ (st / max(np.linalg.norm(st), 1e-9)))
-            Ms = cv2.getRotationMatrix2D(centre_s, float(roll), 1.0)
-            q = (cv2.warpAffine(sil_small, Ms, (SIL_PX, SIL_PX), flags=cv2.INTER_LINEAR) > 127).reshape(-1).astype(np.float32)
-            inter = X @ q
-            iou.append(inter / np.maximum(X_area + q.sum() - inter, 1.0))
-    scores = appearance_weight * _zscore(np.stack(app))  # (rolls, exemplars)
-    if mask is not None:
+    n = library.crop_px
+    # Content turned by +roll (x towards y) is undone by turning it back: cv2's positive angle.
+    turns = [cv2.getRotationMatrix2D((n / 2.0, n / 2.0), float(r), 1.0) for r in rolls]
+    turns_s = [cv2.getRotationMatrix2D((SIL_PX / 2.0, SIL_PX / 2.0), float(r), 1.0) for r in rolls]
+    boxes = box_variants(box) if box_search else [tuple(float(v) for v in box)]
+    app, sil, iou = [], [], []  # each (boxes, rolls, exemplars)
+    for bx in boxes:
+        crop = square_crop(gray, bx, n)
+        turned = np.stack([cv2.warpAffine(crop, M, (n, n), flags=cv2.INTER_LINEAR) for M in turns])
+        app.append(hog_features(turned) @ W.T + b)
+        if m8 is None:
+            continue
+        if silhouette_weight:
+            sil_crop = square_crop(m8, bx, n)
+            st = hog_features(np.stack([cv2.warpAffine(sil_crop, M, (n, n), flags=cv2.INTER_LINEAR) for M in turns]))
+            sil.append((st / np.maximum(np.linalg.norm(st, axis=1, keepdims=True), 1e-9)) @ S.T)
+        sil_small = square_crop(m8, bx, SIL_PX)
+        q = np.stack([cv2.warpAffine(sil_small, M, (SIL_PX, SIL_PX), flags=cv2.INTER_LINEAR) > 127 for M in turns_s])
+        q = q.reshape(len(rolls), -1).astype(np.float32)
+        inter = q @ X.T
+        iou.append(inter / np.maximum(X_area[None] + q.sum(axis=1, keepdims=True) - inter, 1.0))
+    scores = appearance_weight * _zscore(np.stack(app))
+    if m8 is not None:
         if silhouette_weight:
             scores = scores + silhouette_weight * _zscore(np.stack(sil))
         if iou_weight:
             scores = scores + iou_weight * _zscore(np.stack(iou))
     out: list[Hypothesis] = []
     cos_sep = np.cos(np.radians(min_separation_deg))
-    for k in np.argsort(-scores.ravel())[: max(50 * top_k, 200)]:
-        ri, j = np.unravel_index(k, scores.shape)
+    for k in np.argsort(-scores.ravel(), kind="stable")[: max(50 * top_k, 200)]:
+        bi, ri, j = np.unravel_index(k, scores.shape)
         e, roll = int(idx[j]), rolls[ri]
-        h = Hypothesis(int(library.obj_ids[e]), e, roll, float(scores[ri, j]), exemplar_pose(library, e, roll, camera, box))
+        h = Hypothesis(int(library.obj_ids[e]), e, roll, float(scores[bi, ri, j]), exemplar_pose(library, e, roll, camera, boxes[bi]))
         # cos of the angle between rotations A and B is (trace(A B^T) - 1) / 2.
         if any(o.obj_id == h.obj_id and (np.trace(o.pose.R @ h.pose.R.T) - 1) / 2 > cos_sep for o in out):
             continue

@@ -32,11 +32,42 @@ HOG_BINS = 9
 
 
 def hog_features(gray: np.ndarray) -> np.ndarray:
-    """HOG of a square grey crop (8x8 cells, 2x2 blocks, 9 bins, L2-Hys), as float32."""
-    from skimage.feature import hog
+    """HOG of a grey crop (H, W) or of a stack of them (N, H, W): 8x8 cells, 2x2 blocks, 9
+    unsigned orientation bins, L2-Hys, as float32 (D,) or (N, D).
 
-    return hog(gray, orientations=HOG_BINS, pixels_per_cell=(HOG_CELL, HOG_CELL), cells_per_block=(HOG_BLOCK, HOG_BLOCK),
-               block_norm="L2-Hys", feature_vector=True).astype(np.float32)
+    The same features as ``skimage.feature.hog(gray, 9, (8, 8), (2, 2), "L2-Hys")`` (central
+    differences, hard binning of the magnitude by orientation mod 180 deg, whole cells only),
+    computed for a whole stack at once: the coarse search describes every roll of several crops
+    per region, and scikit-image's per-block Python loop took 0.8 ms a crop (here ~0.25 ms)."""
+    g = np.asarray(gray, dtype=np.float64)
+    single = g.ndim == 2
+    if single:
+        g = g[None]
+    n, H, W = g.shape
+    cr, cc = H // HOG_CELL, W // HOG_CELL
+    g_row = np.zeros_like(g)
+    g_col = np.zeros_like(g)
+    g_row[:, 1:-1, :] = g[:, 2:, :] - g[:, :-2, :]
+    g_col[:, :, 1:-1] = g[:, :, 2:] - g[:, :, :-2]
+    g_row = g_row[:, : cr * HOG_CELL, : cc * HOG_CELL]
+    g_col = g_col[:, : cr * HOG_CELL, : cc * HOG_CELL]
+    magnitude = np.sqrt(g_row * g_row + g_col * g_col)
+    angle = np.arctan2(g_row, g_col)
+    angle[angle < 0] += np.pi
+    angle[angle >= np.pi] -= np.pi  # a leftward gradient (pi) is bin 0, as scikit-image has it
+    bins = np.minimum((angle * (HOG_BINS / np.pi)).astype(np.intp), HOG_BINS - 1)
+    cell = (np.arange(cr * HOG_CELL)[:, None] // HOG_CELL) * cc + np.arange(cc * HOG_CELL)[None, :] // HOG_CELL
+    index = (cell[None] + (np.arange(n) * (cr * cc))[:, None, None]) * HOG_BINS + bins
+    hist = np.bincount(index.ravel(), weights=magnitude.ravel(), minlength=n * cr * cc * HOG_BINS)
+    hist = hist.reshape(n, cr, cc, HOG_BINS) / (HOG_CELL * HOG_CELL)
+    br, bc = cr - HOG_BLOCK + 1, cc - HOG_BLOCK + 1
+    blocks = np.stack([hist[:, i:i + br, j:j + bc] for i in range(HOG_BLOCK) for j in range(HOG_BLOCK)], axis=3)
+    blocks = blocks.reshape(n, br, bc, HOG_BLOCK * HOG_BLOCK * HOG_BINS)
+    eps2 = 1e-10  # scikit-image's eps = 1e-5, squared
+    blocks = np.minimum(blocks / np.sqrt((blocks ** 2).sum(axis=-1, keepdims=True) + eps2), 0.2)
+    blocks = blocks / np.sqrt((blocks ** 2).sum(axis=-1, keepdims=True) + eps2)
+    out = blocks.reshape(n, -1).astype(np.float32)
+    return out[0] if single else out
 
 
 def square_crop(image: np.ndarray, box: tuple[float, float, float, float], size: int, pad_frac: float = 0.08) -> np.ndarray:
