@@ -150,8 +150,9 @@ def test_box_search_finds_the_hidden_part(renderer, camera, lmo_models, small_li
 
     box = (100.0, 50.0, 80.0, 40.0)
     variants = box_variants(box)
-    assert len(variants) == 9 and variants[0] == box
+    assert len(variants) == 13 and variants[0] == box
     assert (80.0, 50.0, 100.0, 40.0) in variants and (100.0, 50.0, 72.0, 40.0) in variants  # left side out, right in
+    assert (80.0, 40.0, 100.0, 50.0) in variants  # the top left corner out
     good = {False: 0, True: 0}
     for e in (0, 57, 114, 171, 228):
         obj = int(small_library.obj_ids[e])

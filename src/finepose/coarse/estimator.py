@@ -53,6 +53,9 @@ class NearestExemplarEstimator(Estimator):
         defaults = PipelineOptions()
         for k, v in pipe.items():
             pipe[k] = coerce_option(k, v, getattr(defaults, k), names[k].type)
+        # The box tier's box is the object's exact visible box: its coarse search stays in it
+        # unless ``--option box_search=true`` asks otherwise.
+        self.box_search_box_tier = bool(pipe.get("box_search", False))
         pipe["refine"] = self.refines
         # Evaluation keeps every estimate (recall and AR count them all; precision is reported).
         pipe.setdefault("min_score", 0.0)
@@ -99,7 +102,7 @@ class NearestExemplarEstimator(Estimator):
             return Estimate(target.obj_id, None, failed="the box tier needs a box")
         mask = target.mask if target.mask is not None else segment_in_box(image, target.box)
         hyps = coarse_hypotheses(self.library, image, camera, target.box, obj_ids=[target.obj_id], top_k=1, mask=mask,
-                                 silhouette_weight=self.silhouette_weight)
+                                 silhouette_weight=self.silhouette_weight, box_search=self.box_search_box_tier)
         if not hyps:
             return Estimate(target.obj_id, None, failed="no exemplar of this object in the library")
         h = hyps[0]
@@ -143,7 +146,7 @@ class PipelineEstimator(NearestExemplarEstimator):
             return Estimate(target.obj_id, None, failed="the box tier needs a box")
         mask = target.mask if target.mask is not None else segment_in_box(image, target.box)
         hyps = coarse_hypotheses(self.library, image, camera, target.box, obj_ids=[target.obj_id], top_k=self.top_k, mask=mask,
-                                 silhouette_weight=self.silhouette_weight)
+                                 silhouette_weight=self.silhouette_weight, box_search=self.box_search_box_tier)
         if not hyps:
             return Estimate(target.obj_id, None, failed="no exemplar of this object in the library")
         # Every hypothesis starts one refinement (each aligned briefly, the best finished); the

@@ -83,13 +83,20 @@ def _zscore(x: np.ndarray) -> np.ndarray:
 
 def box_variants(box: Sequence[float], grow: float = 0.25, shrink: float = 0.1) -> list[tuple[float, float, float, float]]:
     """The region ``box`` (x, y, w, h) and the boxes with one side pushed out by ``grow`` or pulled
-    in by ``shrink`` of the box's extent that way (9 in all, the box itself first): a proposal's
-    mask may miss a part of the object that something hides or take in a bit of a neighbour, and
-    the exemplars must fill the object's whole box."""
+    in by ``shrink`` of the box's extent that way, or two adjacent sides pushed out (13 in all, the
+    box itself first): a proposal's mask may miss a part of the object that something hides (often
+    at a corner) or take in a bit of a neighbour, and the exemplars must fill the object's whole
+    box. (Chosen on 50 synthetic LM-O images apart from the test scenes, 172 objects with a
+    proposal: a hypothesis within 20 deg among the best 3 for 44% with the box alone, 61% with
+    the 9 one-side boxes, 64% with the corners too; grow 0.15 / 0.4 gave 56 / 58%, shrink 0.2 56%,
+    two grow steps 0.2 and 0.45 60%.)"""
     x, y, w, h = (float(v) for v in box)
     out = [(x, y, w, h)]
     for f in (grow, -shrink):
         out += [(x - f * w, y, w * (1 + f), h), (x, y, w * (1 + f), h), (x, y - f * h, w, h * (1 + f)), (x, y, w, h * (1 + f))]
+    g = grow
+    out += [(x - g * w, y - g * h, w * (1 + g), h * (1 + g)), (x, y - g * h, w * (1 + g), h * (1 + g)),
+            (x - g * w, y, w * (1 + g), h * (1 + g)), (x, y, w * (1 + g), h * (1 + g))]
     return out
 
 
