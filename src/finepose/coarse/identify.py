@@ -158,31 +158,28 @@ def coarse_hypotheses(
     turns = [cv2.getRotationMatrix2D((n / 2.0, n / 2.0), float(r), 1.0) for r in rolls]
     turns_s = [cv2.getRotationMatrix2D((SIL_PX / 2.0, SIL_PX / 2.0), float(r), 1.0) for r in rolls]
     boxes = box_variants(box) if box_search else [tuple(float(v) for v in box)]
-    app, sil, iou = [], [], []  # each (boxes, rolls, exemplars)
-    for bx in boxes:
-        crop = square_crop(gray, bx, n)
-        turned = np.stack([cv2.warpAffine(crop, M, (n, n), flags=cv2.INTER_LINEAR) for M in turns])
-        app.append(hog_features(turned) @ W.T + b)
-        if m8 is None:
-            continue
-        if silhouette_weight:
-            sil_crop = square_crop(m8, bx, n)
-            st = hog_features(np.stack([cv2.warpAffine(sil_crop, M, (n, n), flags=cv2.INTER_LINEAR) for M in turns]))
-            sil.append((st / np.maximum(np.linalg.norm(st, axis=1, keepdims=True), 1e-9)) @ S.T)
-        sil_small = square_crop(m8, bx, SIL_PX)
-        q = np.stack([cv2.warpAffine(sil_small, M, (SIL_PX, SIL_PX), flags=cv2.INTER_LINEAR) > 127 for M in turns_s])
-        q = q.reshape(len(rolls), -1).astype(np.float32)
-        inter = q @ X.T
-        iou.append(inter / np.maximum(X_area[None] + q.sum(axis=1, keepdims=True) - inter, 1.0))
-    scores = appearance_weight * _zscore(np.stack(app))
+    # Every roll of every box's crop at once: one HOG stack and one product with the classifiers.
+    B, R = len(boxes), len(rolls)
+    turned = np.stack([cv2.warpAffine(square_crop(gray, bx, n), M, (n, n), flags=cv2.INTER_LINEAR) for bx in boxes for M in turns])
+    scores = appearance_weight * _zscore((hog_features(turned) @ W.T + b).reshape(B, R, -1))  # (boxes, rolls, exemplars)
     if m8 is not None:
         if silhouette_weight:
-            scores = scores + silhouette_weight * _zscore(np.stack(sil))
+            st = hog_features(np.stack([cv2.warpAffine(square_crop(m8, bx, n), M, (n, n), flags=cv2.INTER_LINEAR)
+                                        for bx in boxes for M in turns]))
+            sil = (st / np.maximum(np.linalg.norm(st, axis=1, keepdims=True), 1e-9)) @ S.T
+            scores = scores + silhouette_weight * _zscore(sil.reshape(B, R, -1))
         if iou_weight:
-            scores = scores + iou_weight * _zscore(np.stack(iou))
+            q = np.stack([cv2.warpAffine(square_crop(m8, bx, SIL_PX), M, (SIL_PX, SIL_PX), flags=cv2.INTER_LINEAR) > 127
+                          for bx in boxes for M in turns_s]).reshape(B * R, -1).astype(np.float32)
+            inter = q @ X.T
+            iou = inter / np.maximum(X_area[None] + q.sum(axis=1, keepdims=True) - inter, 1.0)
+            scores = scores + iou_weight * _zscore(iou.reshape(B, R, -1))
     out: list[Hypothesis] = []
     cos_sep = np.cos(np.radians(min_separation_deg))
-    for k in np.argsort(-scores.ravel(), kind="stable")[: max(50 * top_k, 200)]:
+    flat = -scores.ravel()
+    m = min(max(50 * top_k, 200), flat.size)
+    best = np.argpartition(flat, m - 1)[:m] if m < flat.size else np.arange(flat.size)
+    for k in best[np.lexsort((best, flat[best]))]:  # best first, ties by index
         bi, ri, j = np.unravel_index(k, scores.shape)
         e, roll = int(idx[j]), rolls[ri]
         h = Hypothesis(int(library.obj_ids[e]), e, roll, float(scores[bi, ri, j]), exemplar_pose(library, e, roll, camera, boxes[bi]))
