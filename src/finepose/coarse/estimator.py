@@ -119,7 +119,9 @@ class PipelineEstimator(NearestExemplarEstimator):
     per object, 40 starts screened for 4 iterations instead of 8: 0.608 at 1.59 s — the exemplar
     ranking is weak, a start near the truth is among 20 for most targets; ranked by appearance
     too, 20 starts: 0.657 / 0.668 / 0.661 with 1 / 3 / 6 finalists at 1.51 / 1.84 / 2.36 s); in
-    the full tier :class:`~finepose.pipeline.PipelineOptions`' defaults hold (its time per image)."""
+    the full tier :class:`~finepose.pipeline.PipelineOptions`' defaults hold (its time per image).
+    The box tier's coarse search stays in the given box unless ``--option box_search=true``
+    (real LM-O: AR_MSPD 0.668 -> 0.619 with it: the given box is the exact visible box)."""
 
     name = "pipeline"
     tiers = ("box", "full")
