@@ -53,12 +53,13 @@ class PipelineOptions:
             view within 20 deg of the truth among its best 3 for 50% of the synthetic LM-O targets
             that have a proposal; the prescreen of 5 for 54%, of 8 for 56% (6 starts by the coarse
             score alone: 58%, at twice the refinement time). Full tier: see the README.
-        box_search: the coarse hypotheses are sought in the proposal's box and in boxes with one
-            side moved out or in (:func:`~finepose.coarse.identify.coarse_hypotheses`): a
-            proposal's mask often misses a hidden part of the object or takes in a bit of a
-            neighbour. Full tier: see the README.
         prescreen_gradient_weight: see ``prescreen`` (of 8 hypotheses, weight 1: 55.6% as above,
             2: 56.2%).
+        box_search: the coarse hypotheses are sought in the proposal's box and in boxes with one
+            side moved out or in (:func:`~finepose.coarse.identify.box_variants`): a proposal's
+            mask often misses a hidden part of the object or takes in a bit of a neighbour, and
+            the exemplars fill the whole object's box. Full tier: see the README (synthetic
+            LM-O AR_MSPD 0.555 -> 0.641, real 0.124 -> 0.133).
         max_refine: at most this many (proposal, object) pairs are refined per image, the
             strongest proposals first (bounds the time per image).
         max_iterations: LM-ICP iterations per refinement.

@@ -131,9 +131,10 @@ def coarse_hypotheses(
 
     ``box_search``: the object may fill a box other than ``box`` (see :func:`box_variants`): every
     variant is scored, z-scored together, and each hypothesis's pose fills its own box. (Measured
-    on 50 synthetic LM-O images, the 157 objects with a proposal of mask IoU >= 0.5: a hypothesis
-    within 20 deg of the truth first for 44% -> 54%, among the best 3 for 54% -> 69%, as with the
-    true visible box, 69%.)"""
+    on the first 50 synthetic LM-O test images, the 157 objects with a proposal of mask IoU >= 0.5:
+    a hypothesis within 20 deg of the truth first for 44% -> 54%, among the best 3 for 54% -> 69%
+    with the 9 one-side boxes — as with the true visible box, 69%; for the 13 boxes see
+    :func:`box_variants`.)"""
     import cv2
 
     from finepose.coarse.library import SIL_PX

@@ -38,7 +38,7 @@ def hog_features(gray: np.ndarray) -> np.ndarray:
     The same features as ``skimage.feature.hog(gray, 9, (8, 8), (2, 2), "L2-Hys")`` (central
     differences, hard binning of the magnitude by orientation mod 180 deg, whole cells only),
     computed for a whole stack at once: the coarse search describes every roll of several crops
-    per region, and scikit-image's per-block Python loop took 0.8 ms a crop (here ~0.25 ms)."""
+    per region, and scikit-image's per-block Python loop took 0.8 ms a crop (here ~0.2 ms in a stack of 36)."""
     g = np.asarray(gray, dtype=np.float64)
     single = g.ndim == 2
     if single:
