@@ -55,6 +55,17 @@ class PipelineOptions:
             score alone: 58%, at twice the refinement time). Full tier: see the README.
         prescreen_gradient_weight: see ``prescreen`` (of 8 hypotheses, weight 1: 55.6% as above,
             2: 56.2%).
+        choice_gradient_weight: with two or more candidates in a proposal, each is rendered at its
+            best hypothesis, and this x how well the image's gradients run the way the rendering's
+            do (z-scored over the candidates) joins its ranking: the LM-O objects of nearly
+            neutral colour (can, egg box, glue) differ in their inner edges more than in colour or
+            outline. (Chosen on 50 synthetic LM-O images apart from the test scenes, 53 objects
+            on proposals of several candidates: the true object first for 79% without, 85 / 87 /
+            85% with weight 0.5 / 1 / 2 and the shading term at 0.5; on the test scenes' 100 such
+            objects 74% -> 86%.)
+        choice_shading_weight: likewise for the lightness correlation of the rendering with the
+            image inside its outline (with gradient weight 1: 0 / 0.5 / 1 / 2 gave 83 / 87 / 87 /
+            77% on the separate set).
         box_search: the coarse hypotheses are sought in the proposal's box and in boxes with one
             side moved out or in (:func:`~finepose.coarse.identify.box_variants`): a proposal's
             mask often misses a hidden part of the object or takes in a bit of a neighbour, and
@@ -94,6 +105,8 @@ class PipelineOptions:
     prescreen: int = 5
     prescreen_gradient_weight: float = 2.0
     box_search: bool = True
+    choice_gradient_weight: float = 1.0
+    choice_shading_weight: float = 0.5
     max_refine: int = 8
     max_iterations: int = 15
     screen_iterations: int = 8
@@ -187,21 +200,43 @@ def _plan(proposals: Sequence[Proposal], models, opt: PipelineOptions) -> list[t
 
 
 def rank_candidates(p: Proposal, image: np.ndarray, camera: Camera, library: Library, models: Mapping[int, ObjectModel],
-                    opt: PipelineOptions) -> tuple[list[int], list]:
-    """A proposal's candidate objects (those with models) best first, by their best coarse
-    hypothesis's score plus ``opt.colour_weight`` x their score in the proposal (among the best
-    ``opt.top_k`` x the number of candidates hypotheses), and the coarse hypotheses (best first,
-    ``max(opt.top_k, opt.prescreen)`` x the number of candidates)."""
-    from finepose.coarse.identify import coarse_hypotheses
+                    opt: PipelineOptions, renderer: Renderer | None = None) -> tuple[list[int], list]:
+    """A proposal's candidate objects (those with models) best first, and the coarse hypotheses
+    (best first, ``max(opt.top_k, opt.prescreen)`` x the number of candidates). The candidates
+    are those among the best ``opt.top_k`` x (number of candidates) hypotheses, ranked by their
+    best hypothesis's score plus ``opt.colour_weight`` x their score in the proposal and, with two
+    or more, ``opt.choice_gradient_weight`` x the gradient agreement and
+    ``opt.choice_shading_weight`` x the shading correlation of the model rendered at that
+    hypothesis (both z-scored over the candidates; one colour render each)."""
+    from finepose.coarse.identify import _zscore, coarse_hypotheses
+    from finepose.fine.refine import appearance_agreement
 
     cands = [o for o in p.obj_ids if o in models]
     hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=max(opt.top_k, opt.prescreen) * len(cands),
                              mask=p.mask, box_search=opt.box_search)
-    best: dict[int, float] = {}
+    best: dict[int, object] = {}
     for h in hyps[: opt.top_k * len(cands)]:  # the ranking's filter, whatever the prescreen's pool
-        best.setdefault(h.obj_id, h.score)  # best first
+        best.setdefault(h.obj_id, h)  # best first
+    objs = list(best)
     colour = dict(p.candidates)
-    return sorted(best, key=lambda o: -(best[o] + opt.colour_weight * colour.get(o, 0.0))), hyps
+    score = np.array([best[o].score + opt.colour_weight * colour.get(o, 0.0) for o in objs])
+    if len(objs) > 1 and (opt.choice_gradient_weight or opt.choice_shading_weight):
+        renderer = renderer or default_renderer()
+        edges = _region_edges(image, p.box)
+        shade, grad = np.array([appearance_agreement(renderer, camera, models[o].proxy(), best[o].pose, image, edges)
+                                for o in objs]).T
+        score = score + opt.choice_gradient_weight * _zscore(grad) + opt.choice_shading_weight * _zscore(shade)
+    return [objs[i] for i in np.argsort(-score, kind="stable")], hyps
+
+
+def _region_edges(image: np.ndarray, box: Sequence[float]):
+    """The image's edges around a region ``box`` (x, y, w, h), half its side beyond it: where the
+    coarse hypotheses' silhouettes, which fill the box turned about its centre, can reach."""
+    from finepose.fine.evidence import EdgeMap
+
+    x, y, w, h = (float(v) for v in box)
+    m = 0.5 * max(w, h)
+    return EdgeMap(image, window=(int(x - m), int(y - m), int(x + w + m), int(y + h + m)))
 
 
 def prescreen_hypotheses(hyps: Sequence, image: np.ndarray, camera: Camera, model: ObjectModel,
@@ -212,13 +247,10 @@ def prescreen_hypotheses(hyps: Sequence, image: np.ndarray, camera: Camera, mode
     gradients with those of the model rendered at their pose (both z-scored over ``hyps``): the
     exemplars' coarse HOG misses the inner edges that tell close views apart."""
     from finepose.coarse.identify import _zscore
-    from finepose.fine.evidence import EdgeMap
     from finepose.fine.refine import gradient_agreement
 
     renderer = renderer or default_renderer()
-    x, y, w, h = (float(v) for v in box)
-    m = 0.5 * max(w, h)  # the hypotheses' silhouettes fill the box, turned about its centre
-    edges = EdgeMap(image, window=(int(x - m), int(y - m), int(x + w + m), int(y + h + m)))
+    edges = _region_edges(image, box)
     grad = np.array([gradient_agreement(renderer, camera, model, hyp.pose, edges) for hyp in hyps])
     score = _zscore(np.array([hyp.score for hyp in hyps])) + gradient_weight * _zscore(grad)
     return [hyps[i] for i in np.argsort(-score, kind="stable")[:keep]]
@@ -234,7 +266,7 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
     them apart."""
     from finepose.fine.refine import refine, shading_agreement, silhouette_iou
 
-    ranked, hyps = rank_candidates(p, image, camera, library, models, opt)
+    ranked, hyps = rank_candidates(p, image, camera, library, models, opt, renderer)
     out: list[Estimate] = []
     for o in ranked[:n_objects]:
         mine = [h for h in hyps if h.obj_id == o]
