@@ -57,6 +57,22 @@ def test_colour_evidence_weighs_in_the_choice_among_candidates(scene, duck_ape_l
     assert chosen({9: 3.0, 1: -3.0}, 4.0) == 9
 
 
+def test_appearance_weighs_in_the_choice_among_candidates(scene, duck_ape_library, lmo_models, renderer):
+    """A proposal over the duck whose colour evidence leans to the ape by enough to outweigh the
+    coarse scores: the duck rendered at its best hypothesis agrees with the image in shading and
+    inner edges and the ape does not, which puts the duck first again."""
+    from finepose.pipeline import PipelineOptions, rank_candidates
+    from finepose.propose import Proposal
+
+    image, cam, truths, masks = scene
+    models = {k: lmo_models[k] for k in (1, 9)}
+    p = Proposal(masks[9], mask_box(masks[9]), 1.0, [(9, -0.7), (1, 0.7)])
+    plain = PipelineOptions(top_k=20, choice_gradient_weight=0.0, choice_shading_weight=0.0)
+    assert rank_candidates(p, image, cam, duck_ape_library, models, plain, renderer)[0] == [1, 9]
+    ranked, hyps = rank_candidates(p, image, cam, duck_ape_library, models, PipelineOptions(top_k=20), renderer)
+    assert ranked == [9, 1] and {h.obj_id for h in hyps} == {1, 9}
+
+
 def test_prescreen_keeps_the_hypothesis_whose_inner_edges_agree(scene, lmo_models, renderer):
     """Three hypotheses of the duck, two turned 25 deg out of the image plane and scored higher by
     the exemplars: the gradient agreement lifts the true pose to the top, the score alone does not."""
