@@ -208,13 +208,13 @@ def rank_candidates(p: Proposal, image: np.ndarray, camera: Camera, library: Lib
     or more, ``opt.choice_gradient_weight`` x the gradient agreement and
     ``opt.choice_shading_weight`` x the shading correlation of the model rendered at that
     hypothesis (both z-scored over the candidates; one colour render each)."""
-    from finepose.coarse.identify import _zscore, coarse_hypotheses
+    from finepose.coarse.identify import Hypothesis, _zscore, coarse_hypotheses
     from finepose.fine.refine import appearance_agreement
 
     cands = [o for o in p.obj_ids if o in models]
     hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=max(opt.top_k, opt.prescreen) * len(cands),
                              mask=p.mask, box_search=opt.box_search)
-    best: dict[int, object] = {}
+    best: dict[int, Hypothesis] = {}
     for h in hyps[: opt.top_k * len(cands)]:  # the ranking's filter, whatever the prescreen's pool
         best.setdefault(h.obj_id, h)  # best first
     objs = list(best)
@@ -258,12 +258,12 @@ def prescreen_hypotheses(hyps: Sequence, image: np.ndarray, camera: Camera, mode
 
 def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, models, opt: PipelineOptions,
                        renderer) -> list[Estimate]:
-    """One proposal's estimates: its candidate objects ranked by their best coarse hypothesis
-    (appearance and silhouette) plus ``colour_weight`` x their colour evidence, the best
-    ``n_objects`` refined from ``top_k`` starts (see ``prescreen``). Only candidates among the proposal's
-    ``top_k`` x (number of candidates) best hypotheses are ranked: the coarse scores filter, colour
-    orders what passes. Candidates without colours share one evidence map, so shape alone tells
-    them apart."""
+    """One proposal's estimates: its candidate objects ranked by :func:`rank_candidates` (best
+    coarse hypothesis, colour evidence and, with several, the rendered model's agreement with the
+    image), the best ``n_objects`` refined from ``top_k`` starts (see ``prescreen``). Only
+    candidates among the proposal's ``top_k`` x (number of candidates) best hypotheses are ranked:
+    the coarse scores filter, colour and appearance order what passes. Candidates without colours
+    share one evidence map, so shape and appearance alone tell them apart."""
     from finepose.fine.refine import refine, shading_agreement, silhouette_iou
 
     ranked, hyps = rank_candidates(p, image, camera, library, models, opt, renderer)
