@@ -121,7 +121,7 @@ class PipelineEstimator(NearestExemplarEstimator):
     too, 20 starts: 0.657 / 0.668 / 0.661 with 1 / 3 / 6 finalists at 1.51 / 1.84 / 2.36 s); in
     the full tier :class:`~finepose.pipeline.PipelineOptions`' defaults hold (its time per image).
     The box tier's coarse search stays in the given box unless ``--option box_search=true``
-    (real LM-O: AR_MSPD 0.668 -> 0.619 with it: the given box is the exact visible box)."""
+    (real LM-O: AR_MSPD 0.659 -> 0.619 with it: the given box is the exact visible box)."""
 
     name = "pipeline"
     tiers = ("box", "full")
