@@ -8,7 +8,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -19,6 +19,9 @@ from finepose.geometry.camera import Camera
 from finepose.models.object_model import ObjectModel
 from finepose.propose.proposal import Proposal, mask_box, mask_iou
 from finepose.render.renderer import Renderer, default_renderer
+
+if TYPE_CHECKING:
+    from finepose.fine.evidence import EdgeMap
 
 
 @dataclass
@@ -200,15 +203,17 @@ def _plan(proposals: Sequence[Proposal], models, opt: PipelineOptions) -> list[t
 
 
 def rank_candidates(p: Proposal, image: np.ndarray, camera: Camera, library: Library, models: Mapping[int, ObjectModel],
-                    opt: PipelineOptions, renderer: Renderer | None = None) -> tuple[list[int], list]:
+                    opt: PipelineOptions, renderer: Renderer | None = None,
+                    edges: EdgeMap | None = None) -> tuple[list[int], list]:
     """A proposal's candidate objects (those with models) best first, and the coarse hypotheses
     (best first, ``max(opt.top_k, opt.prescreen)`` x the number of candidates). The candidates
     are those among the best ``opt.top_k`` x (number of candidates) hypotheses, ranked by their
     best hypothesis's score plus ``opt.colour_weight`` x their score in the proposal and, with two
     or more, ``opt.choice_gradient_weight`` x the gradient agreement and
     ``opt.choice_shading_weight`` x the shading correlation of the model rendered at that
-    hypothesis (both z-scored over the candidates; one colour render each)."""
-    from finepose.coarse.identify import Hypothesis, _zscore, coarse_hypotheses
+    hypothesis (both z-scored over the candidates; one colour render each; ``edges``: the
+    image's :func:`_region_edges` around the proposal, if already made)."""
+    from finepose.coarse.identify import Hypothesis, coarse_hypotheses, zscore
     from finepose.fine.refine import appearance_agreement
 
     cands = [o for o in p.obj_ids if o in models]
@@ -222,14 +227,14 @@ def rank_candidates(p: Proposal, image: np.ndarray, camera: Camera, library: Lib
     score = np.array([best[o].score + opt.colour_weight * colour.get(o, 0.0) for o in objs])
     if len(objs) > 1 and (opt.choice_gradient_weight or opt.choice_shading_weight):
         renderer = renderer or default_renderer()
-        edges = _region_edges(image, p.box)
+        edges = edges if edges is not None else _region_edges(image, p.box)
         shade, grad = np.array([appearance_agreement(renderer, camera, models[o].proxy(), best[o].pose, image, edges)
                                 for o in objs]).T
-        score = score + opt.choice_gradient_weight * _zscore(grad) + opt.choice_shading_weight * _zscore(shade)
+        score = score + opt.choice_gradient_weight * zscore(grad) + opt.choice_shading_weight * zscore(shade)
     return [objs[i] for i in np.argsort(-score, kind="stable")], hyps
 
 
-def _region_edges(image: np.ndarray, box: Sequence[float]):
+def _region_edges(image: np.ndarray, box: Sequence[float]) -> EdgeMap:
     """The image's edges around a region ``box`` (x, y, w, h), half its side beyond it: where the
     coarse hypotheses' silhouettes, which fill the box turned about its centre, can reach."""
     from finepose.fine.evidence import EdgeMap
@@ -241,18 +246,19 @@ def _region_edges(image: np.ndarray, box: Sequence[float]):
 
 def prescreen_hypotheses(hyps: Sequence, image: np.ndarray, camera: Camera, model: ObjectModel,
                          box: Sequence[float], keep: int, gradient_weight: float = 2.0,
-                         renderer: Renderer | None = None) -> list:
+                         renderer: Renderer | None = None, edges: EdgeMap | None = None) -> list:
     """The ``keep`` best of coarse hypotheses ``hyps`` (of ``model``, for the region ``box`` x, y,
     w, h of ``image``) by their score plus ``gradient_weight`` x the agreement of the image's
     gradients with those of the model rendered at their pose (both z-scored over ``hyps``): the
-    exemplars' coarse HOG misses the inner edges that tell close views apart."""
-    from finepose.coarse.identify import _zscore
+    exemplars' coarse HOG misses the inner edges that tell close views apart. ``edges``: the
+    image's :func:`_region_edges` around ``box``, if already made."""
+    from finepose.coarse.identify import zscore
     from finepose.fine.refine import gradient_agreement
 
     renderer = renderer or default_renderer()
-    edges = _region_edges(image, box)
+    edges = edges if edges is not None else _region_edges(image, box)
     grad = np.array([gradient_agreement(renderer, camera, model, hyp.pose, edges) for hyp in hyps])
-    score = _zscore(np.array([hyp.score for hyp in hyps])) + gradient_weight * _zscore(grad)
+    score = zscore(np.array([hyp.score for hyp in hyps])) + gradient_weight * zscore(grad)
     return [hyps[i] for i in np.argsort(-score, kind="stable")[:keep]]
 
 
@@ -266,7 +272,9 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
     share one evidence map, so shape and appearance alone tell them apart."""
     from finepose.fine.refine import refine, shading_agreement, silhouette_iou
 
-    ranked, hyps = rank_candidates(p, image, camera, library, models, opt, renderer)
+    # The edges around the proposal serve the candidates' ranking and the prescreen alike.
+    edges = _region_edges(image, p.box) if opt.refine else None
+    ranked, hyps = rank_candidates(p, image, camera, library, models, opt, renderer, edges)
     out: list[Estimate] = []
     for o in ranked[:n_objects]:
         mine = [h for h in hyps if h.obj_id == o]
@@ -278,7 +286,7 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
         proxy = models[o].proxy()
         if len(mine) > opt.top_k and opt.prescreen > opt.top_k:
             screened = prescreen_hypotheses(mine[: opt.prescreen], image, camera, proxy, p.box, opt.top_k,
-                                            opt.prescreen_gradient_weight, renderer)
+                                            opt.prescreen_gradient_weight, renderer, edges)
         else:
             screened = sorted(mine[: opt.top_k], key=lambda h: -silhouette_iou(renderer, camera, proxy, h.pose, p.mask))
         # No box: refine's box term wants the object's exact box, which a proposal's is not

@@ -77,7 +77,9 @@ def library_rolls(library: Library) -> tuple[float, ...]:
     return tuple(float(r) for r in range(0, 360, 10)) if full_sphere(library.views) else tuple(float(r) for r in DEFAULT_ROLLS_DEG)
 
 
-def _zscore(x: np.ndarray) -> np.ndarray:
+def zscore(x: np.ndarray) -> np.ndarray:
+    """``x`` less its mean over its standard deviation (all elements): scores of different kinds
+    made comparable before they are weighed and summed."""
     return (x - x.mean()) / (x.std() + 1e-9)
 
 
@@ -162,19 +164,19 @@ def coarse_hypotheses(
     # Every roll of every box's crop at once: one HOG stack and one product with the classifiers.
     B, R = len(boxes), len(rolls)
     turned = np.stack([cv2.warpAffine(square_crop(gray, bx, n), M, (n, n), flags=cv2.INTER_LINEAR) for bx in boxes for M in turns])
-    scores = appearance_weight * _zscore((hog_features(turned) @ W.T + b).reshape(B, R, -1))  # (boxes, rolls, exemplars)
+    scores = appearance_weight * zscore((hog_features(turned) @ W.T + b).reshape(B, R, -1))  # (boxes, rolls, exemplars)
     if m8 is not None:
         if silhouette_weight:
             st = hog_features(np.stack([cv2.warpAffine(square_crop(m8, bx, n), M, (n, n), flags=cv2.INTER_LINEAR)
                                         for bx in boxes for M in turns]))
             sil = (st / np.maximum(np.linalg.norm(st, axis=1, keepdims=True), 1e-9)) @ S.T
-            scores = scores + silhouette_weight * _zscore(sil.reshape(B, R, -1))
+            scores = scores + silhouette_weight * zscore(sil.reshape(B, R, -1))
         if iou_weight:
             q = np.stack([cv2.warpAffine(square_crop(m8, bx, SIL_PX), M, (SIL_PX, SIL_PX), flags=cv2.INTER_LINEAR) > 127
                           for bx in boxes for M in turns_s]).reshape(B * R, -1).astype(np.float32)
             inter = q @ X.T
             iou = inter / np.maximum(X_area[None] + q.sum(axis=1, keepdims=True) - inter, 1.0)
-            scores = scores + iou_weight * _zscore(iou.reshape(B, R, -1))
+            scores = scores + iou_weight * zscore(iou.reshape(B, R, -1))
     out: list[Hypothesis] = []
     cos_sep = np.cos(np.radians(min_separation_deg))
     flat = -scores.ravel()
