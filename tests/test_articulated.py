@@ -106,7 +106,7 @@ def test_articulated_refinement_recovers_pose_and_joint(objects, renderer, camer
     assert rigid.extra["joints"]["pivot"] == pytest.approx(0.45 - np.radians(20)) and rigid.score < est.score
     # The joint trust region: one round (no restarts, no second segmentation) moves the pivot
     # towards the truth by at most joint_step_deg; without it, further.
-    one = dict(mask=res.mask > 0, rounds=1, restart_below=0.0, segment_rounds=1)
+    one = dict(mask=res.mask > 0, rounds=1, restart_below=0.0, segment_rounds=1, features="none")
     q_start = 0.45 - np.radians(20)
     step = refine_articulated(res.rgb, camera, m, truth, {"pivot": q_start}, joint_step_deg=0.5, **one)
     assert 0.1 < np.degrees(step.extra["joints"]["pivot"] - q_start) <= 0.5 + 1e-6
@@ -114,6 +114,102 @@ def test_articulated_refinement_recovers_pose_and_joint(objects, renderer, camer
     assert np.degrees(free.extra["joints"]["pivot"] - q_start) > 1.0
     bad = refine(res.rgb, camera, m, Pose(np.eye(3), np.array([0.0, 0.0, -100.0])), mask=res.mask > 0)
     assert not bad.ok and "behind the camera" in bad.failed
+
+
+def test_joint_grid_covers_the_ranges(objects):
+    assert [np.degrees(q["pivot"]) for q in objects["scissors"].grid_q(60.0)] == pytest.approx([22.5], abs=0.1)
+    assert [np.degrees(q["hinge"]) for q in objects["laptop"].grid_q(40.0)] == pytest.approx([20, 60, 100], abs=0.1)
+    ru = objects["ruler"]
+    grid = ru.grid_q(60.0)
+    assert len(grid) == 25 and grid[0]["fold1"] == grid[4]["fold1"] and grid[0]["fold2"] != grid[1]["fold2"]
+    values = np.array([ru.q_vector(q) for q in grid])
+    rng = np.random.default_rng(0)
+    for _ in range(50):  # any configuration is within half a step of the grid on every joint
+        q = ru.q_vector(ru.sample_q(rng))
+        assert np.abs(values - q).min(axis=0).max() <= np.radians(30.0) + 1e-9
+    with pytest.raises(FineposeError, match="step_deg > 0"):
+        ru.grid_q(0.0)
+
+
+@pytest.fixture(scope="module")
+def laptop_library(objects, renderer):
+    from finepose.coarse import build_library
+
+    return build_library({1: objects["laptop"]}, renderer, views="ico1-full", joint_step_deg=40.0)
+
+
+def _laptop_scene(objects, renderer, camera, az, el, hinge_deg, background=None, distance_mm=700.0, at_px=(330.0, 230.0)):
+    from finepose.fine.articulated import render_articulated
+
+    truth = viewpoint_to_pose(Viewpoint(az, el, 10.0, distance_mm), ray=camera.pixel_rays([at_px])[0])
+    res, _ = render_articulated(renderer, camera, objects["laptop"], truth, {"hinge": np.radians(hinge_deg)}, rgb=True)
+    mask = res.mask > 0
+    image = res.rgb if background is None else np.where(mask[..., None], res.rgb, background).astype(np.uint8)
+    return image, mask, truth
+
+
+def test_coarse_pose_and_joints_from_exemplars_at_several_configurations(objects, renderer, camera, tmp_path, laptop_library):
+    from finepose.coarse import Library, coarse_hypotheses
+    from finepose.fine import refine
+
+    lap, lib = objects["laptop"], laptop_library
+    n_views = len(lib) // 3
+    assert lib.joint_values.shape == (len(lib), 1) and lib.joint_names == {1: ["hinge"]}
+    assert lib.exemplar_joints(0)["hinge"] == pytest.approx(np.radians(20), abs=1e-3)
+    assert lib.exemplar_joints(2 * n_views)["hinge"] == pytest.approx(np.radians(100), abs=1e-3)
+    lib = Library.load(lib.save(tmp_path / "lib.npz"))
+    assert lib.exemplar_joints(len(lib) - 1)["hinge"] == pytest.approx(np.radians(100), abs=1e-3)
+    # Lids at angles between the grid's; the second case's best start is not the first hypothesis.
+    for az, el, hinge in [(30.0, 40.0, 85.0), (120.0, 30.0, 40.0)]:
+        image, mask, truth = _laptop_scene(objects, renderer, camera, az, el, hinge)
+        ys, xs = np.nonzero(mask)
+        box = (xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1)
+        hyps = coarse_hypotheses(lib, image, camera, box, mask=mask, top_k=5)
+        assert all(h.joints is not None and set(h.joints) == {"hinge"} for h in hyps)
+        assert min(M.rotation_error_deg(h.pose.R, truth.R) for h in hyps) < 40.0
+        est = refine(image, camera, lap, hyps[0].pose, mask=mask, init_joints=hyps[0].joints, init_uncertainty=(30.0, 0.3, 0.3),
+                     other_starts=[(h.pose, h.joints) for h in hyps[1:]])
+        assert est.ok and "start" in est.extra
+        assert abs(np.degrees(est.extra["joints"]["hinge"]) - hinge) < 3.0
+        assert M.rotation_error_deg(est.pose.R, truth.R) < 5.0
+
+
+def test_find_objects_with_an_articulated_object(objects, renderer, camera, laptop_library):
+    import cv2
+
+    from finepose.data.poses import estimates_record
+    from finepose.data.synth import _photos
+    from finepose.pipeline import PipelineOptions, find_objects
+
+    background = cv2.resize(_photos()[0], (camera.width, camera.height))
+    image, mask, truth = _laptop_scene(objects, renderer, camera, 30.0, 40.0, 85.0, background, 800.0, (300.0, 250.0))
+    ests = find_objects(image, camera, laptop_library, {1: objects["laptop"]}, PipelineOptions(min_score=0.0))
+    best = ests[0]
+    assert best.obj_id == 1 and abs(np.degrees(best.extra["joints"]["hinge"]) - 85.0) < 3.0
+    assert M.rotation_error_deg(best.pose.R, truth.R) < 5.0
+    # Its visible mask comes from the model posed at its joints.
+    assert 2 * np.logical_and(best.extra["mask"], mask).sum() / (best.extra["mask"].sum() + mask.sum()) > 0.9
+    rec = estimates_record("x.png", camera, ests, laptop_library.names)
+    assert rec["objects"][0]["joints"]["hinge"] == pytest.approx(best.extra["joints"]["hinge"])
+
+
+def test_link_anchors_keep_a_folded_ruler_from_a_wrong_fold(objects, renderer, camera):
+    from finepose.evaluate.bench import perturb_pose
+    from finepose.fine.articulated import refine_articulated, render_articulated
+
+    m = objects["ruler"]
+    rng = np.random.default_rng(5)
+    q = m.sample_q(rng)  # both folds near 90 deg
+    truth = viewpoint_to_pose(Viewpoint(rng.uniform(0, 360), rng.uniform(20, 80), rng.uniform(-30, 30), 700.0),
+                              ray=camera.pixel_rays([[320.0, 240.0]])[0])
+    res, _ = render_articulated(renderer, camera, m, truth, q, rgb=True)
+    init = perturb_pose(truth, m.diameter_at(q), np.random.default_rng(0), 15.0, 0.1, 0.05)
+    q0 = m.perturbed_q(q, np.random.default_rng(0))
+    results = {f: refine_articulated(res.rgb, camera, m, init, q0, mask=res.mask > 0, features=f) for f in ("none", "ensemble")}
+    errs = {f: max(m.joint_errors(e.extra["joints"], q).values()) for f, e in results.items()}
+    # The contour alone folds the end segment the wrong way; the per-link shape features do not.
+    assert errs["ensemble"] < 3.0 and errs["none"] > 20.0
+    assert M.rotation_error_deg(results["ensemble"].pose.R, truth.R) < 5.0
 
 
 def test_synth_and_eval_with_articulated_objects(tmp_path, objects, renderer):

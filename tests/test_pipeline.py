@@ -139,7 +139,8 @@ def test_depth_order_of_overlapping_objects(lmo_models, renderer, camera):
     front = Estimate(9, Pose(np.eye(3), np.array([0.0, 0.0, 500.0])), score=0.9)
     back = Estimate(1, Pose(np.eye(3), np.array([20.0, 0.0, 700.0])), score=0.8)
     ests = [back, front]
-    _depth_order(ests, [renderer.render_mask(camera, lmo_models[e.obj_id], e.pose) > 0 for e in ests], lmo_models, camera, renderer)
+    _depth_order(ests, [renderer.render_mask(camera, lmo_models[e.obj_id], e.pose) > 0 for e in ests],
+                 [lmo_models[e.obj_id] for e in ests], camera, renderer)
     assert front.extra["hidden_fraction"] == 0.0 and front.extra["behind"] == []
     assert back.extra["hidden_fraction"] > 0.2 and back.extra["behind"] == [1] and front.extra["in_front_of"] == [0]
     alone = renderer.render_mask(camera, lmo_models[1], back.pose) > 0

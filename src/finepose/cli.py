@@ -601,6 +601,7 @@ def library_build_cmd(
     views: str = typer.Option("thesis", "--views", help="thesis (181 views, upper hemisphere), ico1, ico2, ico3; add -full for the whole sphere (objects lying on any side)."),
     crop_px: int = typer.Option(64, "--crop-px", help="Exemplar crop size (px), a multiple of 8."),
     seed: int = typer.Option(0, "--seed", help="Seed of the background samples and GMM fits."),
+    joint_step_deg: float = typer.Option(60.0, "--joint-step-deg", help="Articulated (URDF) models: render every view at joint values this far apart (each revolute joint's range in parts of at most this)."),
 ) -> None:
     """Render exemplar views of every model and train the classifiers; save one library file."""
     import time
@@ -611,12 +612,15 @@ def library_build_cmd(
 
     if crop_px < 32 or crop_px % 8:
         raise FineposeError(f"--crop-px must be a multiple of 8 and at least 32, got {crop_px}")
+    if not joint_step_deg > 0:
+        raise FineposeError(f"--joint-step-deg must be positive, got {joint_step_deg}")
     ms = load_models(models, scale=scale)
     t0 = time.perf_counter()
     with _progress() as prog:
         task = prog.add_task("library", total=len(ms))
         lib = build_library(ms, default_renderer(), views=views, crop_px=crop_px, seed=seed,
-                            on_object=lambda _: prog.advance(task), models_source=str(models.resolve()), models_scale=scale)
+                            on_object=lambda _: prog.advance(task), models_source=str(models.resolve()), models_scale=scale,
+                            joint_step_deg=joint_step_deg)
     lib.save(out)
     dt = time.perf_counter() - t0
     out_console.print(f"wrote {out}: {len(ms)} objects, {len(lib)} exemplars ({views}), {dt:.1f} s ({dt / len(ms):.1f} s per object)")

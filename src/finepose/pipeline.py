@@ -16,6 +16,7 @@ from finepose.coarse.library import Library
 from finepose.errors import FineposeError
 from finepose.estimate import Estimate
 from finepose.geometry.camera import Camera
+from finepose.models.articulated import rigid_model
 from finepose.models.object_model import ObjectModel
 from finepose.propose.proposal import Proposal, mask_box, mask_iou
 from finepose.render.renderer import Renderer, default_renderer
@@ -177,10 +178,16 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
     else:
         per_proposal = [_estimate_proposal(p, n, image, camera, library, models, opt, renderer) for p, n in plan]
     found = [e for ests in per_proposal for e in ests]
-    kept, sils = _suppress(found, models, camera, renderer, opt)
+    # Each estimate's rigid mesh (an articulated object's posed at its joint values).
+    meshes = [rigid_model(models[e.obj_id], e.extra.get("joints")) for e in found]
+    kept, sils, kept_meshes = _suppress(found, meshes, camera, renderer, opt)
     keep = [i for i, e in enumerate(kept) if e.score >= opt.min_score]
+    _depth_order([kept[i] for i in keep], [sils[i] for i in keep], [kept_meshes[i] for i in keep], camera, renderer)
     kept = [kept[i] for i in keep]
-    _depth_order(kept, [sils[i] for i in keep], models, camera, renderer)
+    own = {id(m) for m in models.values()}
+    for m in meshes:
+        if id(m) not in own:  # posed for this image
+            renderer.forget(m)
     elapsed = time.perf_counter() - t0
     for e in kept:
         e.time_s = elapsed / max(len(kept), 1)
@@ -228,10 +235,27 @@ def rank_candidates(p: Proposal, image: np.ndarray, camera: Camera, library: Lib
     if len(objs) > 1 and (opt.choice_gradient_weight or opt.choice_shading_weight):
         renderer = renderer or default_renderer()
         edges = edges if edges is not None else _region_edges(image, p.box)
-        shade, grad = np.array([appearance_agreement(renderer, camera, models[o].proxy(), best[o].pose, image, edges)
-                                for o in objs]).T
+        agreement = []
+        for o in objs:
+            with posed_proxy(renderer, models[o], best[o].joints) as m:
+                agreement.append(appearance_agreement(renderer, camera, m, best[o].pose, image, edges))
+        shade, grad = np.array(agreement).T
         score = score + opt.choice_gradient_weight * zscore(grad) + opt.choice_shading_weight * zscore(shade)
     return [objs[i] for i in np.argsort(-score, kind="stable")], hyps
+
+
+@contextmanager
+def posed_proxy(renderer: Renderer, model, joints: Mapping[str, float] | None) -> Iterator[ObjectModel]:
+    """The model's silhouette proxy (:meth:`ObjectModel.proxy`) for the ``with`` block; an
+    articulated model's posed at ``joints``, and forgotten by ``renderer`` afterwards."""
+    posed = rigid_model(model, joints)
+    proxy = posed.proxy()
+    try:
+        yield proxy
+    finally:
+        if posed is not model:
+            renderer.forget(proxy)
+            renderer.forget(posed)
 
 
 def _region_edges(image: np.ndarray, box: Sequence[float]) -> EdgeMap:
@@ -249,7 +273,8 @@ def prescreen_hypotheses(hyps: Sequence, image: np.ndarray, camera: Camera, mode
                          renderer: Renderer | None = None, edges: EdgeMap | None = None) -> list:
     """The ``keep`` best of coarse hypotheses ``hyps`` (of ``model``, for the region ``box`` x, y,
     w, h of ``image``) by their score plus ``gradient_weight`` x the agreement of the image's
-    gradients with those of the model rendered at their pose (both z-scored over ``hyps``): the
+    gradients with those of the model (its proxy; an articulated model at the hypothesis's
+    joints) rendered at their pose (both z-scored over ``hyps``): the
     exemplars' coarse HOG misses the inner edges that tell close views apart. ``edges``: the
     image's :func:`_region_edges` around ``box``, if already made."""
     from finepose.coarse.identify import zscore
@@ -257,7 +282,11 @@ def prescreen_hypotheses(hyps: Sequence, image: np.ndarray, camera: Camera, mode
 
     renderer = renderer or default_renderer()
     edges = edges if edges is not None else _region_edges(image, box)
-    grad = np.array([gradient_agreement(renderer, camera, model, hyp.pose, edges) for hyp in hyps])
+    grad = []
+    for hyp in hyps:
+        with posed_proxy(renderer, model, hyp.joints) as m:
+            grad.append(gradient_agreement(renderer, camera, m, hyp.pose, edges))
+    grad = np.array(grad)
     score = zscore(np.array([hyp.score for hyp in hyps])) + gradient_weight * zscore(grad)
     return [hyps[i] for i in np.argsort(-score, kind="stable")[:keep]]
 
@@ -280,33 +309,39 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
         mine = [h for h in hyps if h.obj_id == o]
         if not opt.refine:
             h = mine[0]
-            out.append(Estimate(o, h.pose, score=p.score, coarse_pose=h.pose, box=p.box,
-                                extra={"proposal_score": p.score, "exemplar": h.exemplar, "roll_deg": h.roll_deg}))
+            extra = {"proposal_score": p.score, "exemplar": h.exemplar, "roll_deg": h.roll_deg}
+            if h.joints is not None:
+                extra["joints"] = h.joints
+            out.append(Estimate(o, h.pose, score=p.score, coarse_pose=h.pose, box=p.box, extra=extra))
             continue
-        proxy = models[o].proxy()
         if len(mine) > opt.top_k and opt.prescreen > opt.top_k:
-            screened = prescreen_hypotheses(mine[: opt.prescreen], image, camera, proxy, p.box, opt.top_k,
+            screened = prescreen_hypotheses(mine[: opt.prescreen], image, camera, models[o], p.box, opt.top_k,
                                             opt.prescreen_gradient_weight, renderer, edges)
         else:
-            screened = sorted(mine[: opt.top_k], key=lambda h: -silhouette_iou(renderer, camera, proxy, h.pose, p.mask))
+            ious = []
+            for h in mine[: opt.top_k]:
+                with posed_proxy(renderer, models[o], h.joints) as m:
+                    ious.append(silhouette_iou(renderer, camera, m, h.pose, p.mask))
+            screened = [mine[i] for i in np.argsort(-np.array(ious), kind="stable")]
         # No box: refine's box term wants the object's exact box, which a proposal's is not
         # (measured on synthetic scenes: with the proposal box widened by 15%, 29% of good coarse
         # poses ended within 6 deg; without a box, all of them). Every hypothesis is a start of one
         # refinement (aligned briefly, the best fit finished): measured, 43% of targets within 6 deg
         # against 29% refining the best-screened hypothesis alone. The segmentation is refine's
         # own CRF (real LM-O full tier: AR_MSPD 0.105 against 0.081 with GrabCut's wide margins).
-        est = refine(image, camera, models[o], screened[0].pose, features=opt.features, renderer=renderer,
+        est = refine(image, camera, models[o], screened[0].pose, features=opt.features, renderer=renderer, init_joints=screened[0].joints,
                      mask=p.mask if p.source in opt.proposal_masks else None,
                      init_uncertainty=(30.0, 0.3, 0.3), max_iterations=opt.max_iterations,
                      segment_max_side_px=opt.segment_max_side_px,
-                     other_starts=[h.pose for h in screened[1:]],
+                     other_starts=[h.pose if h.joints is None else (h.pose, h.joints) for h in screened[1:]],
                      screen_iterations=opt.screen_iterations, finalists=opt.finalists, appearance=opt.appearance)
         if not est.ok:
             continue
         won = screened[est.extra.get("start", 0)] if est.extra.get("start", 0) < len(screened) else screened[0]
         est.coarse_pose = won.pose
         # The detection score: the outline's fit and the shading inside it (see PipelineOptions).
-        shade = shading_agreement(renderer, camera, proxy, est.pose, image)
+        with posed_proxy(renderer, models[o], est.extra.get("joints")) as m:
+            shade = shading_agreement(renderer, camera, m, est.pose, image)
         est.extra.update(fit_score=est.score, shading=shade, proposal_score=p.score, exemplar=won.exemplar, roll_deg=won.roll_deg)
         est.score = 0.5 * (est.score + max(shade, 0.0))
         out.append(est)
@@ -335,7 +370,8 @@ class ProposalPool:
                                 "of `finepose eval`): leave out --option processes; in the full tier --workers N "
                                 "alone puts N processes on each image")
         for m in models.values():
-            m.proxy()  # simplified once here, not in every process
+            if isinstance(m, ObjectModel):
+                m.proxy()  # simplified once here, not in every process
         # Spawned, not forked: a forked child would inherit this process's GL context.
         self._pool = ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"), initializer=_pool_init,
                                          initargs=(library, dict(models)))
@@ -392,28 +428,32 @@ def _pool_task(args) -> list[Estimate]:
     return _estimate_proposal(p, n, image, camera, st["library"], st["models"], opt, st["renderer"])
 
 
-def _suppress(found: list[Estimate], models, camera: Camera, renderer: Renderer,
-              opt: PipelineOptions) -> tuple[list[Estimate], list[np.ndarray]]:
-    """Greedy non-maximum suppression by score over rendered silhouettes (any objects): the kept
-    estimates and their silhouettes (H, W)."""
+def _suppress(found: list[Estimate], meshes: Sequence[ObjectModel], camera: Camera, renderer: Renderer,
+              opt: PipelineOptions) -> tuple[list[Estimate], list[np.ndarray], list[ObjectModel]]:
+    """Greedy non-maximum suppression by score over rendered silhouettes (any objects; ``meshes``
+    the estimates' meshes): the kept estimates, their silhouettes (H, W) and meshes."""
     kept: list[Estimate] = []
     sils: list[np.ndarray] = []
-    for e in sorted(found, key=lambda e: -e.score):
-        sil = renderer.render_mask(camera, models[e.obj_id], e.pose) > 0
+    kept_meshes: list[ObjectModel] = []
+    for i in sorted(range(len(found)), key=lambda i: -found[i].score):
+        e = found[i]
+        sil = renderer.render_mask(camera, meshes[i], e.pose) > 0
         if not sil.any():
             continue
         if all(mask_iou(sil, s) < opt.nms_iou for s in sils):
             kept.append(e)
             sils.append(sil)
-    return kept, sils
+            kept_meshes.append(meshes[i])
+    return kept, sils, kept_meshes
 
 
-def _depth_order(ests: list[Estimate], alone: list[np.ndarray], models, camera: Camera, renderer: Renderer) -> None:
+def _depth_order(ests: list[Estimate], alone: list[np.ndarray], meshes: Sequence[ObjectModel], camera: Camera,
+                 renderer: Renderer) -> None:
     """Each estimate's visible mask and box, the share of its silhouette (``alone``, H x W each)
-    hidden, and who is in front of whom."""
+    hidden, and who is in front of whom (``meshes``: the estimates' meshes)."""
     if not ests:
         return
-    res = renderer.render(camera, [(models[e.obj_id], e.pose) for e in ests])
+    res = renderer.render(camera, [(m, e.pose) for m, e in zip(meshes, ests)])
     for i, e in enumerate(ests):
         vis = res.mask == i + 1
         hidden = alone[i] & ~vis
@@ -518,7 +558,12 @@ def _estimate_images(images, camera, library, models, out, options, on_image, pr
         d = out / stem
         d.mkdir(parents=True, exist_ok=True)
         write_json(d / "poses.json", estimates_record(str(path), camera, ests, library.names, dt))
-        write_image(d / "overlay.png", draw_overlay(renderer, camera, image, [(models[e.obj_id], e.pose) for e in ests]))
+        meshes = [rigid_model(models[e.obj_id], e.extra.get("joints")) for e in ests]
+        write_image(d / "overlay.png", draw_overlay(renderer, camera, image, list(zip(meshes, [e.pose for e in ests]))))
+        own = {id(m) for m in models.values()}
+        for m in meshes:
+            if id(m) not in own:  # posed for this image
+                renderer.forget(m)
         rows += [BopResult(0, k, e.obj_id, float(e.score), e.pose, dt) for e in ests]
         res = ImageResult(path, d, ests, dt)
         results.append(res)

@@ -106,8 +106,11 @@ class NearestExemplarEstimator(Estimator):
         if not hyps:
             return Estimate(target.obj_id, None, failed="no exemplar of this object in the library")
         h = hyps[0]
+        extra = {"exemplar": h.exemplar, "roll_deg": h.roll_deg}
+        if h.joints is not None:
+            extra["joints"] = h.joints
         return Estimate(h.obj_id, h.pose, score=h.score, coarse_pose=h.pose, box=target.box, time_s=time.perf_counter() - t0,
-                        extra={"exemplar": h.exemplar, "roll_deg": h.roll_deg})
+                        extra=extra)
 
 
 @register_estimator
@@ -156,8 +159,9 @@ class PipelineEstimator(NearestExemplarEstimator):
         # The segmentation is refine's own (the CRF with the silhouette as a soft prior): measured
         # on real LM-O, AR_MSPD 0.523 against 0.477 with GrabCut and its wide seed margins (prior
         # widths 0.08 / 0.12 / 0.16 of the object's size: 0.523 / 0.516 / 0.529).
-        best = refine(image, camera, target.model, hyps[0].pose, mask=target.mask, box=target.box, features=self.features,
-                      init_uncertainty=(30.0, 0.3, 0.3), other_starts=[h.pose for h in hyps[1:]],
+        best = refine(image, camera, target.model, hyps[0].pose, mask=target.mask if target.mask is not None or hyps[0].joints is None else mask, box=target.box, features=self.features,
+                      init_uncertainty=(30.0, 0.3, 0.3), init_joints=hyps[0].joints,
+                      other_starts=[h.pose if h.joints is None else (h.pose, h.joints) for h in hyps[1:]],
                       screen_iterations=self.pipeline_options.screen_iterations, finalists=self.box_finalists,
                       appearance=self.pipeline_options.appearance)
         if not best.ok:

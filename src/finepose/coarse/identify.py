@@ -19,13 +19,15 @@ DEFAULT_ROLLS_DEG = tuple(range(-40, 41, 10))
 
 @dataclass
 class Hypothesis:
-    """One way to explain a region: object, exemplar index, roll (deg), LDA score and the pose."""
+    """One way to explain a region: object, exemplar index, roll (deg), LDA score and the pose;
+    for an articulated object, the joint values (name -> rad / mm) its exemplar shows."""
 
     obj_id: int
     exemplar: int
     roll_deg: float
     score: float
     pose: Pose
+    joints: dict[str, float] | None = None
 
 
 def exemplar_pose(library: Library, exemplar: int, roll_deg: float, camera: Camera, box: Sequence[float]) -> Pose:
@@ -125,7 +127,8 @@ def coarse_hypotheses(
     whitened-HOG LDA score of the grey crop and, with the object's ``mask`` (then the crop is cut out
     on black, as the exemplars are rendered), ``silhouette_weight`` x the cosine similarity of the
     mask's HOG with the exemplar silhouettes' and ``iou_weight`` x the IoU of the mask with the
-    exemplar silhouettes (32 px square crops). Hypotheses of one object whose rotations lie within
+    exemplar silhouettes (32 px square crops). Hypotheses of one object (and, for articulated
+    objects, one configuration) whose rotations lie within
     ``min_separation_deg`` of a better one are left out, so that the few returned cover
     different explanations rather than neighbouring views of one. (Defaults measured on LM-O, box tier with the
     GrabCut mask of :func:`segment_in_box`: a hypothesis within 30 deg among the best 3 for 59% of
@@ -185,9 +188,10 @@ def coarse_hypotheses(
     for k in best[np.lexsort((best, flat[best]))]:  # best first, ties by index
         bi, ri, j = np.unravel_index(k, scores.shape)
         e, roll = int(idx[j]), rolls[ri]
-        h = Hypothesis(int(library.obj_ids[e]), e, roll, float(scores[bi, ri, j]), exemplar_pose(library, e, roll, camera, boxes[bi]))
+        h = Hypothesis(int(library.obj_ids[e]), e, roll, float(scores[bi, ri, j]), exemplar_pose(library, e, roll, camera, boxes[bi]),
+                       library.exemplar_joints(e))
         # cos of the angle between rotations A and B is (trace(A B^T) - 1) / 2.
-        if any(o.obj_id == h.obj_id and (np.trace(o.pose.R @ h.pose.R.T) - 1) / 2 > cos_sep for o in out):
+        if any(o.obj_id == h.obj_id and o.joints == h.joints and (np.trace(o.pose.R @ h.pose.R.T) - 1) / 2 > cos_sep for o in out):
             continue
         out.append(h)
         if len(out) >= top_k:

@@ -95,7 +95,11 @@ class Library:
     silhouette's larger side (px) times the render distance (mm), at focal ``focal_px``: a
     box of side ``s`` px seen with focal ``f`` puts the object at ``side_distance * f / focal_px / s`` mm, ``center_offset`` (E, 2) the projected model origin relative to the silhouette box centre
     in units of that side. ``colors`` maps obj_id to a colour GMM (weights, means, covariances in
-    Lab) of the object, ``background`` is a background colour GMM.
+    Lab) of the object, ``background`` is a background colour GMM. Articulated objects'
+    exemplars are rendered at a few configurations (:meth:`ArticulatedModel.grid_q`):
+    ``joint_values`` (E, J) holds each exemplar's joint values (rad / mm) in the order of
+    ``joint_names[obj_id]``, NaN past an object's joints and for rigid objects (None when the
+    library has no articulated object).
     """
 
     obj_ids: np.ndarray
@@ -117,6 +121,8 @@ class Library:
     colors: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
     background: dict[str, np.ndarray] = field(default_factory=dict)
     hog_mean: np.ndarray | None = None
+    joint_values: np.ndarray | None = None
+    joint_names: dict[int, list[str]] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.obj_ids)
@@ -135,6 +141,13 @@ class Library:
             raise FineposeError(f"{src}: has no models of the library's object ids {missing}")
         return {k: m for k, m in ms.items() if k in set(self.object_ids)}
 
+    def exemplar_joints(self, exemplar: int) -> dict[str, float] | None:
+        """The joint values (name -> rad / mm) an exemplar was rendered at; None for rigid objects."""
+        names = self.joint_names.get(int(self.obj_ids[exemplar]))
+        if not names or self.joint_values is None:
+            return None
+        return {n: float(v) for n, v in zip(names, self.joint_values[exemplar])}
+
     @property
     def object_ids(self) -> list[int]:
         return sorted(int(i) for i in np.unique(self.obj_ids))
@@ -150,9 +163,12 @@ class Library:
             "focal_px": self.focal_px, "views": self.views, "models_source": self.models_source,
             "models_scale": self.models_scale,
             "names": {str(k): v for k, v in self.names.items()}, "color_objects": sorted(self.colors),
+            "joint_names": {str(k): v for k, v in self.joint_names.items()},
         }
         arrays = {k: getattr(self, k) for k in ("obj_ids", "azimuth_deg", "elevation_deg", "hog", "hog_sil", "silhouettes", "lda_w", "lda_b",
                                                  "side_distance", "center_offset", "hog_mean")}
+        if self.joint_values is not None:
+            arrays["joint_values"] = self.joint_values
         for obj_id, g in self.colors.items():
             for k, v in g.items():
                 arrays[f"color_{obj_id}_{k}"] = v
@@ -187,6 +203,8 @@ class Library:
             focal_px=float(meta["focal_px"]), views=meta["views"],
             models_source=meta["models_source"], models_scale=float(meta.get("models_scale", 1.0)), names={int(k): v for k, v in meta["names"].items()}, colors=colors,
             background=background, hog_mean=z["hog_mean"],
+            joint_values=z["joint_values"] if "joint_values" in z else None,
+            joint_names={int(k): list(v) for k, v in meta.get("joint_names", {}).items()},
         )
 
 
@@ -305,55 +323,38 @@ def build_library(
     on_object: Callable[[int], None] | None = None,
     models_source: str = "",
     models_scale: float = 1.0,
+    joint_step_deg: float = 60.0,
 ) -> Library:
     """Render and describe every object's exemplar views and train the classifiers (see the module
     doc). Whitened-HOG LDA: one shared covariance over exemplars and natural-image background crops,
-    ``w_i = S^-1 (x_i - mu)``, bias ``-w_i . (x_i + mu) / 2``."""
+    ``w_i = S^-1 (x_i - mu)``, bias ``-w_i . (x_i + mu) / 2``. Articulated objects are rendered at
+    every configuration of :meth:`~finepose.models.articulated.ArticulatedModel.grid_q` with
+    ``joint_step_deg`` (so many times the views: the folding ruler's two joints of 300 deg make 25
+    configurations at 60 deg)."""
     if not models:
         raise FineposeError("no models to build a library from")
+    from finepose.data.synth import _photos
     from finepose.models.articulated import ArticulatedModel
 
-    moving = [m.name for m in models.values() if isinstance(m, ArticulatedModel)]
-    if moving:
-        raise FineposeError(f"articulated objects ({', '.join(moving)}) have no exemplar library yet: the library takes rigid models")
-    import cv2
-
-    from finepose.data.synth import _photos
-
     focal = 600.0
-    rows: dict[str, list] = {k: [] for k in ("obj_ids", "az", "el", "hog", "hog_sil", "sil", "size", "offset")}
+    rows: dict[str, list] = {k: [] for k in ("obj_ids", "az", "el", "hog", "hog_sil", "sil", "size", "offset", "joints")}
     colors: dict[int, dict[str, np.ndarray]] = {}
-    names = {}
+    names: dict[int, str] = {}
+    joint_names: dict[int, list[str]] = {}
     render_px = 4 * crop_px
-    for obj_id, m in models.items():
-        names[int(obj_id)] = m.name
-        # Distance at which the object's diameter spans ~render_px * 0.8 pixels.
-        dist = focal * m.diameter_mm / (0.8 * render_px)
-        cam = Camera.from_intrinsics(focal, focal, render_px / 2.0, render_px / 2.0, render_px, render_px)
-        obj_px = []
-        for vp in viewpoint_set(views, dist):
-            pose = viewpoint_to_pose(vp)
-            res = renderer.render(cam, [(m, pose)], rgb=True, ambient=0.45)
-            mask = res.mask > 0
-            ys, xs = np.nonzero(mask)
-            if len(xs) < 20:
-                continue
-            box = (xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1)
-            gray = cv2.cvtColor(res.rgb, cv2.COLOR_RGB2GRAY)
-            rows["hog"].append(hog_features(square_crop(gray, box, crop_px)))
-            rows["hog_sil"].append(hog_features(square_crop(mask.astype(np.uint8) * 255, box, crop_px)))
-            rows["sil"].append((square_crop(mask.astype(np.uint8) * 255, box, SIL_PX) > 127).reshape(-1))
-            side = max(box[2], box[3])
-            origin = cam.project(pose.apply(np.zeros((1, 3))))[0]
-            centre = np.array([box[0] + box[2] / 2.0, box[1] + box[3] / 2.0])
-            rows["obj_ids"].append(int(obj_id))
-            rows["az"].append(vp.azimuth_deg)
-            rows["el"].append(vp.elevation_deg)
-            # Size normalised to the library's reference distance (size x distance is constant).
-            rows["size"].append(side * dist)
-            rows["offset"].append((origin - centre) / side)
-            obj_px.append(res.rgb[mask][:: max(1, mask.sum() // 400)])
-        if m.has_color and obj_px:
+    cam = Camera.from_intrinsics(focal, focal, render_px / 2.0, render_px / 2.0, render_px, render_px)
+    for obj_id, model in models.items():
+        names[int(obj_id)] = model.name
+        obj_px: list[np.ndarray] = []
+        if isinstance(model, ArticulatedModel):
+            joint_names[int(obj_id)] = model.joint_names
+            for q in model.grid_q(joint_step_deg):
+                posed = model.posed(q)
+                _add_exemplars(renderer, cam, posed, int(obj_id), model.q_vector(q), views, crop_px, rows, obj_px)
+                renderer.forget(posed)  # a posed mesh, used once
+        else:
+            _add_exemplars(renderer, cam, model, int(obj_id), np.zeros(0), views, crop_px, rows, obj_px)
+        if model.has_color and obj_px:
             colors[int(obj_id)] = fit_gmm(lab_colors(np.concatenate(obj_px)), 5, seed)
         if on_object is not None:
             on_object(int(obj_id))
@@ -367,11 +368,50 @@ def build_library(
     W = np.linalg.solve(S, (X - mu).T).T
     b = -0.5 * np.einsum("ij,ij->i", W, X + mu)
     bg = fit_gmm(lab_colors(np.concatenate([p.reshape(-1, 3)[::37] for p in _photos()])), 8, seed)
+    joint_values = None
+    if joint_names:
+        joint_values = np.full((len(rows["joints"]), max(len(v) for v in joint_names.values())), np.nan)
+        for i, v in enumerate(rows["joints"]):
+            joint_values[i, : len(v)] = v
     return Library(
         obj_ids=np.array(rows["obj_ids"], np.int32), azimuth_deg=np.array(rows["az"]), elevation_deg=np.array(rows["el"]),
         hog=X.astype(np.float32), hog_sil=np.stack(rows["hog_sil"]).astype(np.float32),
         silhouettes=np.stack(rows["sil"]).astype(np.uint8), lda_w=W.astype(np.float32),
         lda_b=b.astype(np.float32), side_distance=np.array(rows["size"]), center_offset=np.array(rows["offset"]), crop_px=crop_px,
         focal_px=focal, views=views, models_source=models_source, models_scale=models_scale, names=names, colors=colors,
-        background=bg, hog_mean=mu.astype(np.float32),
+        background=bg, hog_mean=mu.astype(np.float32), joint_values=joint_values, joint_names=joint_names,
     )
+
+
+def _add_exemplars(renderer: Renderer, cam: Camera, m: ObjectModel, obj_id: int, joints: np.ndarray, views: str,
+                   crop_px: int, rows: dict[str, list], obj_px: list[np.ndarray]) -> None:
+    """Render the rigid mesh ``m`` (object ``obj_id`` at joint values ``joints``, empty for a rigid
+    object) from every viewpoint of ``views`` with ``cam`` and append each exemplar's features to
+    ``rows`` and a sample of its rendered colours to ``obj_px``."""
+    import cv2
+
+    # Distance at which the object's diameter spans ~80% of the render.
+    dist = cam.fx * m.diameter_mm / (0.8 * cam.width)
+    for vp in viewpoint_set(views, dist):
+        pose = viewpoint_to_pose(vp)
+        res = renderer.render(cam, [(m, pose)], rgb=True, ambient=0.45)
+        mask = res.mask > 0
+        ys, xs = np.nonzero(mask)
+        if len(xs) < 20:
+            continue
+        box = (xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1)
+        gray = cv2.cvtColor(res.rgb, cv2.COLOR_RGB2GRAY)
+        rows["hog"].append(hog_features(square_crop(gray, box, crop_px)))
+        rows["hog_sil"].append(hog_features(square_crop(mask.astype(np.uint8) * 255, box, crop_px)))
+        rows["sil"].append((square_crop(mask.astype(np.uint8) * 255, box, SIL_PX) > 127).reshape(-1))
+        side = max(box[2], box[3])
+        origin = cam.project(pose.apply(np.zeros((1, 3))))[0]
+        centre = np.array([box[0] + box[2] / 2.0, box[1] + box[3] / 2.0])
+        rows["obj_ids"].append(obj_id)
+        rows["az"].append(vp.azimuth_deg)
+        rows["el"].append(vp.elevation_deg)
+        # Size normalised to the library's reference distance (size x distance is constant).
+        rows["size"].append(side * dist)
+        rows["offset"].append((origin - centre) / side)
+        rows["joints"].append(joints)
+        obj_px.append(res.rgb[mask][:: max(1, mask.sum() // 400)])

@@ -43,13 +43,11 @@ def visible_mask(dist_model: np.ndarray, dist_test: np.ndarray, delta_mm: float 
 def instance_model(model, gt) -> ObjectModel:
     """The rigid mesh of one annotated instance: the model itself, or an articulated model posed at
     the instance's ``joints`` (from ``scene_gt.json``)."""
-    from finepose.models.articulated import ArticulatedModel
+    from finepose.models.articulated import ArticulatedModel, rigid_model
 
-    if isinstance(model, ArticulatedModel):
-        if "joints" not in gt.extra:
-            raise FineposeError(f"object {gt.obj_id} is articulated but its scene_gt entry {gt.gt_id} has no joints")
-        return model.posed(gt.extra["joints"])
-    return model
+    if isinstance(model, ArticulatedModel) and "joints" not in gt.extra:
+        raise FineposeError(f"object {gt.obj_id} is articulated but its scene_gt entry {gt.gt_id} has no joints")
+    return rigid_model(model, gt.extra.get("joints"))
 
 
 def compute_gt_info(

@@ -3,7 +3,8 @@
 One object per detection: object id and name, ``R`` (9, row-major) and ``t`` (3, mm) mapping model
 to camera, ``score`` (0..1), ``box`` ``[x, y, w, h]`` (px) of the visible part, ``mask`` as COCO
 RLE (``{"size": [H, W], "counts": str}``, decodable with ``pycocotools.mask.decode``),
-``hidden_fraction`` and the depth order (``behind`` / ``in_front_of``: indices into the list).
+``hidden_fraction`` and the depth order (``behind`` / ``in_front_of``: indices into the list);
+articulated objects also ``joints`` (joint name -> value, rad or mm).
 """
 
 from __future__ import annotations
@@ -53,6 +54,8 @@ def estimates_record(image: str, camera: Camera, estimates: Sequence[Estimate], 
             "hidden_fraction": e.extra.get("hidden_fraction"),
             "behind": e.extra.get("behind", []), "in_front_of": e.extra.get("in_front_of", []),
         })
+        if "joints" in e.extra:  # articulated objects: joint values, rad / mm
+            objs[-1]["joints"] = {k: float(v) for k, v in e.extra["joints"].items()}
     return {"format": POSES_FORMAT, "version": 1, "image": image, "width": camera.width, "height": camera.height,
             "K": camera.K.reshape(-1).tolist(), "time_s": time_s, "objects": objs}
 

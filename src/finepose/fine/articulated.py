@@ -7,7 +7,9 @@ Each round renders every link at the current estimate into one frame (mutual occ
 of every silhouette pixel known), takes the silhouette contour with each point's link and
 link-frame 3D point, matches it to the observed contour both ways (oriented nearest points), and
 solves for the update with the correspondences fixed (Huber-robust point-to-line distances, a
-prior on the initial pose).
+prior on the initial pose). At the start, the shape features (bhog, shape context, chamfer, as for
+rigid objects) match the whole contours and PROSAC keeps, link by link, the matches one rigid pose
+of that link explains: these anchors guide the first rounds.
 """
 
 from __future__ import annotations
@@ -99,6 +101,39 @@ def _project(camera: Camera, R: np.ndarray, t: np.ndarray, model: ArticulatedMod
     return camera.project(out @ R.T + t)
 
 
+def link_anchors(camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping[str, float], c: LinkContour, ev,
+                 features: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Shape-feature correspondences between the articulated contour ``c`` (at ``pose``, ``q``)
+    and the observed contour of the evidence ``ev`` (thesis §3.2.2 per link): the source(s)
+    match the whole contours (``bhog``, ``shape-context``, ``chamfer`` or ``ensemble``), then
+    PROSAC keeps, link by link, the matches consistent with one rigid pose of that link (each
+    link is rigid; the object as a whole is not), and for ``ensemble`` the k-means agreement
+    picks among the sources. Returns (link index (K,), link-frame points (K, 3), image points
+    (K, 2)), or None with fewer than 4."""
+    from finepose.fine.ensemble import ensemble_matches, prosac_inliers, source_matches
+    from finepose.fine.features import Matches
+    from finepose.fine.refine import SOURCES
+
+    ip, iang = ev.sampled.points, ev.sampled.tangents
+    m_ok, i_ok = ~c.outside, ~ev.sampled.occluded
+    if ev.hidden is not None:
+        m_ok = m_ok & ~pixel_values(ev.hidden, c.points)
+    T = model.link_transforms(q)
+    link_pose = [pose @ Pose(T[lk][:3, :3], T[lk][:3, 3]) for lk in model.links]
+    kept: dict[str, Matches] = {}
+    for name in (SOURCES if features == "ensemble" else (features,)):
+        m = source_matches(name, c.points, c.tangents, ip, iang, m_ok, i_ok)
+        parts = [prosac_inliers(m.subset(c.link[m.model_idx] == k), c.p_link, ip, camera, link_pose[k])
+                 for k in range(len(model.links)) if np.any(c.link[m.model_idx] == k)]
+        kept[name] = Matches(*(np.concatenate([getattr(p, f) for p in parts]) if parts else np.zeros(0, int)
+                               for f in ("model_idx", "image_idx", "quality")))
+    final = ensemble_matches(kept, ip, c.points) if features == "ensemble" else kept[features]
+    if len(final) < 4:
+        return None
+    idx = final.model_idx.astype(int)
+    return c.link[idx], c.p_link[idx], ip[final.image_idx.astype(int)]
+
+
 def _apply(pose: Pose, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(R, t) of ``pose`` updated by ``x = (w rad, v mm, ...)``: ``R' = exp(w) R``, ``t' = t + v``."""
     return rotation_exp(x[:3]) @ pose.R, pose.t + x[3:6]
@@ -116,7 +151,8 @@ def silhouette_iou_articulated(renderer: Renderer, camera: Camera, model: Articu
 
 
 def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px,
-           rigid_rounds, t0, outside_falloff: float = 2.0, joint_step_deg: float | None = 10.0) -> Estimate:
+           rigid_rounds, t0, outside_falloff: float = 2.0, joint_step_deg: float | None = 10.0, features: str = "none",
+           anchor_weight: float = 0.2) -> Estimate:
     """One alignment from (``init_pose``, ``q0``) on the evidence ``ev`` (see :func:`refine_articulated`)."""
     from finepose.fine.lm_icp import ImageEvidence
 
@@ -137,12 +173,15 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
         prior = np.array([np.radians(r_deg)] * 3 + [xy_frac * d] * 2 + [z_frac * float(init_pose.t[2])])
     pose, qv = init_pose, q_start.copy()
     trace: list[float] = []
+    anchors = None
     for rnd in range(rounds):
         free = joints and rnd >= rigid_rounds
         try:
             c = articulated_contour(renderer, camera, model, pose, model.q_dict(qv), n_points)
         except FineposeError:
             break
+        if rnd == 0 and features != "none":
+            anchors = link_anchors(camera, model, pose, model.q_dict(qv), c, ev, features)
         span = max(np.ptp(c.points[:, 0]), np.ptp(c.points[:, 1]))
         gate = max(10.0, 0.25 * span)
         # Model -> image: each model contour point to its oriented nearest observed point.
@@ -177,10 +216,17 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
         far = r0 > band
         w_out[far] = (band / r0[far]) ** (0.5 * outside_falloff)
 
+        # The anchors (fixed from the start) guide the first rounds; their weight fades as the
+        # contour's correspondences, re-found every round, take over.
+        w_anchor = np.sqrt(anchor_weight * np.exp(-rnd / 2.0) / len(anchors[0])) if anchors is not None else 0.0
+
         def residuals(x: np.ndarray) -> np.ndarray:
             R, t = _apply(base_pose, x[:6])
-            uv = _project(camera, R, t, model, x[6:] if free else base_q, link, p_link)
+            qx = x[6:] if free else base_q
+            uv = _project(camera, R, t, model, qx, link, p_link)
             r = w_out * np.einsum("ij,ij->i", uv - tgt, nrm) / np.sqrt(len(tgt))
+            if w_anchor:
+                r = np.concatenate([r, w_anchor * (_project(camera, R, t, model, qx, anchors[0], anchors[1]) - anchors[2]).ravel()])
             if prior is not None:
                 # Prior on the initial pose (not the round's start), on rotation and translation.
                 w = rotation_log(R @ init_pose.R.T)
@@ -235,6 +281,12 @@ def refine_articulated(
     segment_rounds: int = 2,
     outside_falloff: float = 2.0,
     joint_step_deg: float | None = 10.0,
+    other_starts: Sequence[tuple[Pose, Mapping[str, float] | None]] = (),
+    screen_rounds: int = 4,
+    finalists: int = 1,
+    features: str = "ensemble",
+    anchor_weight: float = 0.2,
+    unmasked_features: bool = False,
 ) -> Estimate:
     """Recover the pose and joint values of an articulated ``model`` in ``image`` from an initial
     pose and configuration (default: every joint at 0 or mid-range).
@@ -253,6 +305,24 @@ def refine_articulated(
     round moves a revolute joint at most this far (None: only its limits bound it; measured on
     synthetic scenes with oracle masks, joints 20 deg off: success 0.607 -> 0.627, AR_MSPD 0.868 ->
     0.886, with 5 / 10 / 15 / 20 deg all within one target of each other).
+
+    ``other_starts``: more (pose, joint values) starts as plausible as the initial one (e.g. coarse
+    hypotheses from exemplars at several configurations; None joint values: ``init_joints``'):
+    every start is aligned for ``screen_rounds`` rounds, the best ``finalists`` by silhouette IoU
+    are finished, and the joint restarts begin from the best of them; ``extra["start"]`` is its
+    index (the initial pose being 0). Without a mask the object is segmented once, seeded at
+    the initial pose.
+
+    ``features``: shape-feature correspondences per link (:func:`link_anchors`: ``bhog``,
+    ``shape-context``, ``chamfer``, ``ensemble``; ``none`` for the contour alone), found at each
+    alignment's start and kept as point-to-point residuals whose weight (``anchor_weight`` x the
+    mean squared reprojection error, against the contour's mean squared distance) fades by
+    ``exp(-round / 2)``. (Synthetic scenes, oracle masks, joints 20 deg off: success 0.631 ->
+    0.643, AR_MSPD 0.887 -> 0.939, 0.28 -> 0.51 s per object; weight 0.1 / 0.2 / 0.5 / 1 on a
+    separate set: 0.659 / 0.698 / 0.690 / 0.635, none 0.675.) Only with a given ``mask`` unless
+    ``unmasked_features``: against a segmentation's outline they cost more than they gave (same
+    scenes, no mask: success 0.324 -> 0.332, median joint error 4.6 -> 3.9 deg, but AR_MSPD
+    0.617 -> 0.594 and 0.73 -> 1.47 s per object).
     """
     from finepose.fine.evidence import gather_evidence, segment_object
 
@@ -260,6 +330,8 @@ def refine_articulated(
     camera.check_image(image, "image")
     renderer = renderer or default_renderer()
     q0 = model.clip_q(model.check_q(init_joints or {}, "initial joint values"))
+    starts = [(init_pose, q0)] + [(p, model.clip_q(model.check_q(q if q is not None else q0, f"start {i + 1}'s joint values")))
+                                  for i, (p, q) in enumerate(other_starts)]
 
     def failed(reason: str) -> Estimate:
         return Estimate(model.obj_id, None, failed=reason, time_s=time.perf_counter() - t0, extra={"joints": q0})
@@ -281,17 +353,37 @@ def refine_articulated(
         ev = gather_evidence(obs, bx, n_points, occluders)
     except FineposeError as exc:
         return failed(str(exc))
-    args = (ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px, rigid_rounds, t0, outside_falloff, joint_step_deg)
-    best = _align(image, camera, model, init_pose, q0, *args)
+    if mask is None and not unmasked_features:
+        features = "none"
+    args = (ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px, rigid_rounds, t0, outside_falloff, joint_step_deg,
+            features, anchor_weight)
+    start = 0
+    if len(starts) > 1:
+        short = (ev, renderer, n_points, screen_rounds) + args[4:]
+        screened = [_align(image, camera, model, p, q, *short) for p, q in starts]
+        order = sorted(range(len(starts)), key=lambda i: -(screened[i].score if screened[i].ok else -1.0))
+        best = None
+        for i in order[: max(1, finalists)]:
+            if not screened[i].ok:
+                continue
+            # Finished from the start, not from the screened pose: the prior stays on the start.
+            est = _align(image, camera, model, starts[i][0], starts[i][1], *args)
+            if est.ok and (best is None or est.score > best.score):
+                best, start = est, i
+        if best is None:
+            best = screened[order[0]]
+    else:
+        best = _align(image, camera, model, init_pose, q0, *args)
+    pose0, q_start = starts[start]
     if joints and model.joints and best.ok and best.score < restart_below:
         for j in model.joints:
             step = np.radians(restart_deg) if j.type == "revolute" else 0.2 * (j.upper - j.lower)
             for sign in (1.0, -1.0):
-                q = dict(q0)
-                q[j.name] = float(np.clip(q0[j.name] + sign * step, j.lower, j.upper))
-                if q[j.name] == q0[j.name]:
+                q = dict(q_start)
+                q[j.name] = float(np.clip(q_start[j.name] + sign * step, j.lower, j.upper))
+                if q[j.name] == q_start[j.name]:
                     continue
-                est = _align(image, camera, model, init_pose, q, *args)
+                est = _align(image, camera, model, pose0, q, *args)
                 if est.ok and est.score > best.score:
                     best = est
     if mask is None and best.ok and segment_rounds > 1:
@@ -302,10 +394,12 @@ def refine_articulated(
             renderer.forget(posed)
             ev2 = gather_evidence(obs, bx, n_points, occluders)
             again = _align(image, camera, model, best.pose, best.extra["joints"], ev2, renderer, n_points, rounds,
-                           init_uncertainty, joints, huber_px, 0, t0, outside_falloff, joint_step_deg)
+                           init_uncertainty, joints, huber_px, 0, t0, outside_falloff, joint_step_deg, features, anchor_weight)
             if again.ok:
                 best = again
         except FineposeError:
             pass
     best.time_s = time.perf_counter() - t0
+    if len(starts) > 1:
+        best.extra["start"] = start
     return best

@@ -207,7 +207,7 @@ def refine(
     segment_prior_width: float = 0.08,
     segment_margins: tuple[float, float] = (0.08, 0.09),
     segment_iterations: int = 2,
-    other_starts: Sequence[Pose] = (),
+    other_starts: Sequence[Pose | tuple[Pose, Mapping[str, float] | None]] = (),
     screen_iterations: int = 8,
     hypothesis_score: float = 0.8,
     finalists: int = 1,
@@ -238,7 +238,8 @@ def refine(
             0.970; without masks on real LM-O, AR_MSPD 0.867 -> 0.855).
         other_starts: more starting poses as plausible as ``init_pose`` (e.g. from exemplars):
             all are aligned for ``screen_iterations`` LM-ICP iterations and the best is finished
-            (its index, ``init_pose`` being 0, is ``extra["start"]``).
+            (its index, ``init_pose`` being 0, is ``extra["start"]``). For an articulated model
+            a start may be a (pose, joint values) pair; a plain pose takes ``init_joints``.
         finalists: of several starts, this many of the best screened are finished and the
             best of them kept.
         appearance: rank starts (screened and finished) by the fit score plus the agreement of
@@ -280,14 +281,16 @@ def refine(
     """
     from finepose.models.articulated import ArticulatedModel
 
+    if features not in FEATURES + ("none",):
+        raise FineposeError(f"features must be one of {', '.join(FEATURES + ('none',))}, got {features!r}")
     if isinstance(model, ArticulatedModel):
         from finepose.fine.articulated import refine_articulated
 
+        starts = [s if isinstance(s, tuple) else (s, None) for s in other_starts]
         return refine_articulated(image, camera, model, init_pose, init_joints, mask=mask, box=box, occluders=occluders, renderer=renderer,
-                                  init_uncertainty=init_uncertainty, joints=articulate)
+                                  init_uncertainty=init_uncertainty, joints=articulate, other_starts=starts, finalists=finalists,
+                                  features=features)
     t0 = time.perf_counter()
-    if features not in FEATURES + ("none",):
-        raise FineposeError(f"features must be one of {', '.join(FEATURES + ('none',))}, got {features!r}")
     if segment_method not in SEGMENT_METHODS:
         raise FineposeError(f"segment_method must be one of {', '.join(SEGMENT_METHODS)}, got {segment_method!r}")
     camera.check_image(image, "image")

@@ -163,12 +163,38 @@ class ArticulatedModel:
             out[j.name] = float(np.clip(q[j.name] + (1 if rng.uniform() < 0.5 else -1) * step, j.lower, j.upper))
         return out
 
+    def grid_q(self, step_deg: float = 60.0, prismatic_steps: int = 3) -> list[dict[str, float]]:
+        """A few configurations that cover the joints' ranges: each revolute joint at the centres
+        of ``ceil(range / step_deg)`` equal parts of its range (prismatic ones: of
+        ``prismatic_steps`` parts), every combination, the first joint varying slowest. No joint
+        value is then more than half a part (``step_deg / 2``) from one of the grid's."""
+        if step_deg <= 0 or prismatic_steps < 1:
+            raise FineposeError(f"{self.name}: the joint grid needs step_deg > 0 and prismatic_steps >= 1, "
+                                f"got {step_deg} and {prismatic_steps}")
+        axes = []
+        for j in self.joints:
+            span = j.upper - j.lower
+            n = max(1, int(np.ceil(np.degrees(span) / step_deg - 1e-3))) if j.type == "revolute" else prismatic_steps
+            axes.append(j.lower + (np.arange(n) + 0.5) * span / n)
+        grids = np.meshgrid(*axes, indexing="ij") if axes else []
+        flat = np.stack([g.ravel() for g in grids], axis=1) if axes else np.zeros((1, 0))
+        return [self.q_dict(row) for row in flat]
+
     def sample_q(self, rng: np.random.Generator) -> dict[str, float]:
         """A configuration uniform within the limits."""
         return {j.name: float(rng.uniform(j.lower, j.upper)) for j in self.joints}
 
 
 # ---------------------------------------------------------------- URDF
+def rigid_model(model: "ObjectModel | ArticulatedModel", joints: Mapping[str, float] | None = None) -> ObjectModel:
+    """The rigid mesh to render or measure: ``model`` itself, or an articulated model posed at
+    ``joints`` (name -> rad / mm; missing ones at :meth:`ArticulatedModel.default_q`). A posed mesh
+    is a new object each call: a renderer that drew it should ``forget`` it."""
+    if isinstance(model, ArticulatedModel):
+        return model.posed(model.check_q(joints or {}))
+    return model
+
+
 def _mesh_path(urdf: Path, link: str, filename: str) -> Path:
     name = filename
     for prefix in ("file://", "package://"):
