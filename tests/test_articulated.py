@@ -240,6 +240,15 @@ def test_synth_and_eval_with_articulated_objects(tmp_path, objects, renderer):
     assert m["joint_err_median"] < 20.0
     rigid = run_eval(EvalConfig(dataset=str(root), estimator="fine", oracle_mask=True, options={"articulate": False}))
     assert rigid.summary["metrics"]["joint_err_median"] == pytest.approx(20.0, abs=0.5)
+    # From the image alone: exemplars at a few configurations, the estimates matched to the
+    # targets by the boxes of the models posed at their joint values.
+    from finepose.coarse import build_library
+
+    lib = build_library({1: loaded[1], 3: loaded[3]}, renderer, views="ico1-full").save(tmp_path / "lib.npz")
+    full = run_eval(EvalConfig(dataset=str(root), estimator="nearest-exemplar", tier="full", options={"library": str(lib)}))
+    assert full.summary["failures"] == [] and len(full.rows) == 4
+    matched = [r for r in full.rows if r["failed"] is None]
+    assert matched and all(r["est_joints"] is not None for r in matched)
 
 
 def test_refine_command_with_a_urdf(tmp_path, objects, renderer, camera):

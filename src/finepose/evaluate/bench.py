@@ -247,11 +247,20 @@ def match_estimates(targets: list[tuple[int, list[float] | None]], ests: list[Es
     return matched, tp
 
 
+def _model_points(st: _WorkerState, obj_id: int, joints: dict | None) -> np.ndarray:
+    """Points of a model (its evaluation subsample; an articulated one's vertices at ``joints``)."""
+    if obj_id in st.points:
+        return st.points[obj_id]
+    model = st.models[obj_id]
+    V = model.vertices(model.check_q(joints or {}))
+    return V[np.linspace(0, len(V) - 1, min(len(V), 5000)).astype(int)]
+
+
 def _match_full(st: _WorkerState, im: BopImage, targets: list, ests: list[Estimate]) -> tuple[list[Estimate | None], int]:
     K = im.camera.K
-    gts = [(g.obj_id, projected_box(g.pose, K, st.points[g.obj_id])) for g in targets]
+    gts = [(g.obj_id, projected_box(g.pose, K, _model_points(st, g.obj_id, g.extra.get("joints")))) for g in targets]
     # Like with like: the projected box of the whole model at the estimated and at the true pose.
-    boxes = [projected_box(e.pose, K, st.points[e.obj_id]) if e.ok else None for e in ests]
+    boxes = [projected_box(e.pose, K, _model_points(st, e.obj_id, e.extra.get("joints"))) if e.ok else None for e in ests]
     return match_estimates(gts, ests, boxes)
 
 
