@@ -96,6 +96,24 @@ def test_library_build_command(tmp_path, lmo_root):
     r = subprocess.run([sys.executable, "-m", "finepose.cli", "library", "build", "--models", str(lmo_root / "models_eval"),
                         "--crop-px", "50", "--out", str(tmp_path / "x.npz")], capture_output=True, text=True)
     assert r.returncode == 2 and "--crop-px" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "finepose.cli", "library", "build", "--models", str(lmo_root / "models_eval"),
+                        "--joint-step-deg", "0", "--out", str(tmp_path / "x.npz")], capture_output=True, text=True)
+    assert r.returncode == 2 and "--joint-step-deg" in r.stderr and not (tmp_path / "x.npz").exists()
+
+
+def test_library_build_command_with_urdf_models(tmp_path):
+    from finepose.demo import demo_data_dir
+
+    out = tmp_path / "art.npz"
+    r = subprocess.run([sys.executable, "-m", "finepose.cli", "library", "build", "--models",
+                        str(demo_data_dir().parent / "articulated" / "scissors"), "--views", "ico1", "--joint-step-deg", "15",
+                        "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    lib = Library.load(out)
+    # The pivot's 45 deg in three parts: every view at 7.5, 22.5 and 37.5 deg.
+    assert sorted({round(float(np.degrees(v)), 1) for v in lib.joint_values[:, 0]}) == [7.5, 22.5, 37.5]
+    values, counts = np.unique(lib.joint_values[:, 0], return_counts=True)
+    assert len(set(counts)) == 1 and list(lib.joint_names.values()) == [["pivot"]]
 
 
 def test_masked_query_on_clutter(renderer, camera, lmo_models, small_library):

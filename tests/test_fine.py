@@ -40,6 +40,23 @@ def test_procrustes_normalise():
     np.testing.assert_allclose(n * s + c, pts)
 
 
+def test_chi2_cost():
+    from finepose.fine.features import chi2_cost
+
+    rng = np.random.default_rng(0)
+    A = rng.dirichlet(np.ones(12), 5)
+    B = np.vstack([A[2], np.eye(12)[:3], np.zeros(12)])
+    C = chi2_cost(A, B)
+    assert C.shape == (5, 5)
+    np.testing.assert_allclose(C[2, 0], 0.0, atol=1e-12)  # a histogram against itself
+    # Against another histogram, 0.5 * sum (a - b)^2 / (a + b) over the bins where either is
+    # non-zero, by the definition; against an empty one, half the mass.
+    want = 0.5 * np.sum((A[:, None] - B[None, :4]) ** 2 / (A[:, None] + B[None, :4]), axis=2)
+    np.testing.assert_allclose(C[:, :4], want, rtol=1e-12)
+    np.testing.assert_allclose(C[:, 4], 0.5, rtol=1e-12)
+    np.testing.assert_allclose(chi2_cost(np.eye(3)[:1], np.eye(3)[1:]), 1.0)  # disjoint: 1
+
+
 @pytest.mark.parametrize("source", ["shape-context", "bhog", "chamfer"])
 def test_each_source_matches_a_contour_to_itself_moved(renderer, camera, lmo_models, source):
     """The same contour, shifted, scaled and re-sampled from another start: matches land on the
