@@ -159,7 +159,11 @@ class PipelineEstimator(NearestExemplarEstimator):
         # The segmentation is refine's own (the CRF with the silhouette as a soft prior): measured
         # on real LM-O, AR_MSPD 0.523 against 0.477 with GrabCut and its wide seed margins (prior
         # widths 0.08 / 0.12 / 0.16 of the object's size: 0.523 / 0.516 / 0.529).
-        best = refine(image, camera, target.model, hyps[0].pose, mask=target.mask if target.mask is not None or hyps[0].joints is None else mask, box=target.box, features=self.features,
+        # An articulated object holds to GrabCut's cut of the box: its own segmentation is seeded
+        # by the first start's silhouette only, which is off in shape too (first 10 synthetic
+        # images, no oracle mask: success 0.067 -> 0.133).
+        held = target.mask if target.mask is not None or hyps[0].joints is None else mask
+        best = refine(image, camera, target.model, hyps[0].pose, mask=held, box=target.box, features=self.features,
                       init_uncertainty=(30.0, 0.3, 0.3), init_joints=hyps[0].joints,
                       other_starts=[h.pose if h.joints is None else (h.pose, h.joints) for h in hyps[1:]],
                       screen_iterations=self.pipeline_options.screen_iterations, finalists=self.box_finalists,

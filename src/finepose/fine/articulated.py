@@ -318,7 +318,7 @@ def refine_articulated(
     alignment's start and kept as point-to-point residuals whose weight (``anchor_weight`` x the
     mean squared reprojection error, against the contour's mean squared distance) fades by
     ``exp(-round / 2)``. (Synthetic scenes, oracle masks, joints 20 deg off: success 0.631 ->
-    0.643, AR_MSPD 0.887 -> 0.939, 0.28 -> 0.51 s per object; weight 0.1 / 0.2 / 0.5 / 1 on a
+    0.639, AR_MSPD 0.887 -> 0.939, 0.28 -> 0.53 s per object; weight 0.1 / 0.2 / 0.5 / 1 on a
     separate set: 0.659 / 0.698 / 0.690 / 0.635, none 0.675.) Only with a given ``mask`` unless
     ``unmasked_features``: against a segmentation's outline they cost more than they gave (same
     scenes, no mask: success 0.324 -> 0.332, median joint error 4.6 -> 3.9 deg, but AR_MSPD
@@ -326,7 +326,11 @@ def refine_articulated(
     """
     from finepose.fine.evidence import gather_evidence, segment_object
 
+    from finepose.fine.ensemble import FEATURES
+
     t0 = time.perf_counter()
+    if features not in FEATURES + ("none",):
+        raise FineposeError(f"features must be one of {', '.join(FEATURES + ('none',))}, got {features!r}")
     camera.check_image(image, "image")
     renderer = renderer or default_renderer()
     q0 = model.clip_q(model.check_q(init_joints or {}, "initial joint values"))
