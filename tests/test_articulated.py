@@ -210,6 +210,8 @@ def test_link_anchors_keep_a_folded_ruler_from_a_wrong_fold(objects, renderer, c
     # The contour alone folds the end segment the wrong way; the per-link shape features do not.
     assert errs["ensemble"] < 3.0 and errs["none"] > 20.0
     assert M.rotation_error_deg(results["ensemble"].pose.R, truth.R) < 5.0
+    with pytest.raises(FineposeError, match="features must be one of"):
+        refine_articulated(res.rgb, camera, m, init, q0, mask=res.mask > 0, features="sift")
 
 
 def test_synth_and_eval_with_articulated_objects(tmp_path, objects, renderer):
