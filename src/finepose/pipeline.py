@@ -184,10 +184,7 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
     keep = [i for i, e in enumerate(kept) if e.score >= opt.min_score]
     _depth_order([kept[i] for i in keep], [sils[i] for i in keep], [kept_meshes[i] for i in keep], camera, renderer)
     kept = [kept[i] for i in keep]
-    own = {id(m) for m in models.values()}
-    for m in meshes:
-        if id(m) not in own:  # posed for this image
-            renderer.forget(m)
+    _forget_posed(renderer, meshes, models)
     elapsed = time.perf_counter() - t0
     for e in kept:
         e.time_s = elapsed / max(len(kept), 1)
@@ -309,10 +306,7 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
         mine = [h for h in hyps if h.obj_id == o]
         if not opt.refine:
             h = mine[0]
-            extra = {"proposal_score": p.score, "exemplar": h.exemplar, "roll_deg": h.roll_deg}
-            if h.joints is not None:
-                extra["joints"] = h.joints
-            out.append(Estimate(o, h.pose, score=p.score, coarse_pose=h.pose, box=p.box, extra=extra))
+            out.append(Estimate(o, h.pose, score=p.score, coarse_pose=h.pose, box=p.box, extra={"proposal_score": p.score, **h.record()}))
             continue
         if len(mine) > opt.top_k and opt.prescreen > opt.top_k:
             screened = prescreen_hypotheses(mine[: opt.prescreen], image, camera, models[o], p.box, opt.top_k,
@@ -333,7 +327,7 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
                      mask=p.mask if p.source in opt.proposal_masks else None,
                      init_uncertainty=(30.0, 0.3, 0.3), max_iterations=opt.max_iterations,
                      segment_max_side_px=opt.segment_max_side_px,
-                     other_starts=[h.pose if h.joints is None else (h.pose, h.joints) for h in screened[1:]],
+                     other_starts=[h.start for h in screened[1:]],
                      screen_iterations=opt.screen_iterations, finalists=opt.finalists, appearance=opt.appearance)
         if not est.ok:
             continue
@@ -426,6 +420,15 @@ def _pool_task(args) -> list[Estimate]:
     image, camera, p, n, opt = args
     st = _POOL_STATE
     return _estimate_proposal(p, n, image, camera, st["library"], st["models"], opt, st["renderer"])
+
+
+def _forget_posed(renderer: Renderer, meshes: Sequence[ObjectModel], models: Mapping[int, ObjectModel]) -> None:
+    """Free the renderer's copies of the meshes posed for one image (those that are not
+    ``models`` themselves: articulated objects at their joint values)."""
+    own = {id(m) for m in models.values()}
+    for m in meshes:
+        if id(m) not in own:
+            renderer.forget(m)
 
 
 def _suppress(found: list[Estimate], meshes: Sequence[ObjectModel], camera: Camera, renderer: Renderer,
@@ -560,10 +563,7 @@ def _estimate_images(images, camera, library, models, out, options, on_image, pr
         write_json(d / "poses.json", estimates_record(str(path), camera, ests, library.names, dt))
         meshes = [rigid_model(models[e.obj_id], e.extra.get("joints")) for e in ests]
         write_image(d / "overlay.png", draw_overlay(renderer, camera, image, list(zip(meshes, [e.pose for e in ests]))))
-        own = {id(m) for m in models.values()}
-        for m in meshes:
-            if id(m) not in own:  # posed for this image
-                renderer.forget(m)
+        _forget_posed(renderer, meshes, models)
         rows += [BopResult(0, k, e.obj_id, float(e.score), e.pose, dt) for e in ests]
         res = ImageResult(path, d, ests, dt)
         results.append(res)

@@ -106,11 +106,8 @@ class NearestExemplarEstimator(Estimator):
         if not hyps:
             return Estimate(target.obj_id, None, failed="no exemplar of this object in the library")
         h = hyps[0]
-        extra = {"exemplar": h.exemplar, "roll_deg": h.roll_deg}
-        if h.joints is not None:
-            extra["joints"] = h.joints
         return Estimate(h.obj_id, h.pose, score=h.score, coarse_pose=h.pose, box=target.box, time_s=time.perf_counter() - t0,
-                        extra=extra)
+                        extra=h.record())
 
 
 @register_estimator
@@ -165,7 +162,7 @@ class PipelineEstimator(NearestExemplarEstimator):
         held = target.mask if target.mask is not None or hyps[0].joints is None else mask
         best = refine(image, camera, target.model, hyps[0].pose, mask=held, box=target.box, features=self.features,
                       init_uncertainty=(30.0, 0.3, 0.3), init_joints=hyps[0].joints,
-                      other_starts=[h.pose if h.joints is None else (h.pose, h.joints) for h in hyps[1:]],
+                      other_starts=[h.start for h in hyps[1:]],
                       screen_iterations=self.pipeline_options.screen_iterations, finalists=self.box_finalists,
                       appearance=self.pipeline_options.appearance)
         if not best.ok:

@@ -29,6 +29,20 @@ class Hypothesis:
     pose: Pose
     joints: dict[str, float] | None = None
 
+    @property
+    def start(self) -> "Pose | tuple[Pose, dict[str, float]]":
+        """The hypothesis as a start of :func:`finepose.fine.refine` (``other_starts``): its pose,
+        with its joint values for an articulated object."""
+        return self.pose if self.joints is None else (self.pose, self.joints)
+
+    def record(self) -> dict:
+        """What an estimate made from it keeps in ``extra``: ``exemplar``, ``roll_deg`` and, for
+        an articulated object, ``joints``."""
+        out = {"exemplar": self.exemplar, "roll_deg": self.roll_deg}
+        if self.joints is not None:
+            out["joints"] = self.joints
+        return out
+
 
 def exemplar_pose(library: Library, exemplar: int, roll_deg: float, camera: Camera, box: Sequence[float]) -> Pose:
     """The pose that shows exemplar ``exemplar`` turned by ``roll_deg`` filling ``box`` (x, y, w, h)."""

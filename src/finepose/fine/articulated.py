@@ -110,9 +110,8 @@ def link_anchors(camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping
     link is rigid; the object as a whole is not), and for ``ensemble`` the k-means agreement
     picks among the sources. Returns (link index (K,), link-frame points (K, 3), image points
     (K, 2)), or None with fewer than 4."""
-    from finepose.fine.ensemble import ensemble_matches, prosac_inliers, source_matches
+    from finepose.fine.ensemble import SOURCES, ensemble_matches, prosac_inliers, source_matches
     from finepose.fine.features import Matches
-    from finepose.fine.refine import SOURCES
 
     ip, iang = ev.sampled.points, ev.sampled.tangents
     m_ok, i_ok = ~c.outside, ~ev.sampled.occluded

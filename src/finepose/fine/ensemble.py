@@ -9,6 +9,7 @@ from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose
 
 FEATURES = ("bhog", "shape-context", "chamfer", "ensemble")
+SOURCES = FEATURES[:-1]  # the single sources the ensemble combines
 
 
 def prosac_inliers(

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from finepose.errors import FineposeError
 from finepose.estimate import Estimate
 from finepose.evaluate.metrics import contour_re_rmse
-from finepose.fine.ensemble import FEATURES, ensemble_matches, prosac_inliers, source_matches
+from finepose.fine.ensemble import FEATURES, SOURCES, ensemble_matches, prosac_inliers, source_matches
 from finepose.fine.evidence import (
     SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, gather_evidence, segment_object, sobel_xy,
 )
@@ -22,9 +22,6 @@ from finepose.geometry.pose import Pose
 from finepose.models.object_model import ObjectModel
 from finepose.render.contour import contour_from_render, model_contour, pixel_values, tangent_angles
 from finepose.render.renderer import Renderer, default_renderer
-
-SOURCES = ("bhog", "shape-context", "chamfer")
-
 
 # Weights of the appearance terms when ranking starts (``refine(appearance=True)``), against the fit
 # score's 1 (measured on real LM-O, box tier: see :class:`~finepose.coarse.estimator.PipelineEstimator`).
