@@ -116,6 +116,31 @@ def test_articulated_refinement_recovers_pose_and_joint(objects, renderer, camer
     assert not bad.ok and "behind the camera" in bad.failed
 
 
+@pytest.mark.parametrize("name", ["ruler", "laptop"])
+def test_alignment_jacobian_matches_finite_differences(objects, camera, name):
+    from scipy.optimize import approx_fprime
+
+    from finepose.fine.articulated import _round_problem
+    from finepose.geometry.pose import rotation_exp
+
+    m, rng = objects[name], np.random.default_rng(3)
+    qv = m.q_vector(m.sample_q(rng))
+    base = Pose(rotation_exp(rng.normal(size=3)), np.array([10.0, -20.0, 700.0]))
+    init = Pose(rotation_exp(0.2 * rng.normal(size=3)) @ base.R, base.t + 5.0)
+    n = 40
+    link, p_link = rng.integers(0, len(m.links), n), 30.0 * rng.normal(size=(n, 3))
+    tgt, nrm = 300.0 + 50.0 * rng.normal(size=(n, 2)), rng.normal(size=(n, 2))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    anchors = (link[:8], p_link[:8] + 1.0, tgt[:8])
+    prior = np.array([0.3, 0.3, 0.3, 20.0, 20.0, 30.0])
+    for fixed in (None, qv):  # joints free, joints held
+        f, jac = _round_problem(camera, m, base, fixed, link, p_link, tgt, nrm, rng.random(n), anchors, 0.3, init, prior)
+        x = np.concatenate([0.1 * rng.normal(size=3), 3.0 * rng.normal(size=3)] + ([qv + 0.1] if fixed is None else []))
+        numeric = np.array([approx_fprime(x, lambda y, i=i: f(y)[i], 1e-6) for i in range(len(f(x)))])
+        assert jac(x).shape == numeric.shape == (n + 16 + 6, len(x))
+        np.testing.assert_allclose(jac(x), numeric, atol=1e-4 * np.abs(numeric).max())
+
+
 def test_joint_grid_covers_the_ranges(objects):
     assert [np.degrees(q["pivot"]) for q in objects["scissors"].grid_q(60.0)] == pytest.approx([22.5], abs=0.1)
     assert [np.degrees(q["hinge"]) for q in objects["laptop"].grid_q(40.0)] == pytest.approx([20, 60, 100], abs=0.1)

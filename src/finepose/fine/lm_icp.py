@@ -68,10 +68,13 @@ def apply_update(pose: Pose, delta: np.ndarray) -> Pose:
     return Pose(rotation_exp(delta[:3]) @ pose.R, pose.t + delta[3:])
 
 
-def project_with_jacobian(camera: Camera, pose: Pose, pts_model: np.ndarray, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+def project_with_jacobian(camera: Camera, pose: Pose | tuple[np.ndarray, np.ndarray], pts_model: np.ndarray,
+                          jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """Projected points (N, 2), their Jacobian (N, 2, 6) w.r.t. the update ``(w, v)`` (None unless
-    ``jacobian``), and depths."""
-    Xc = pose.apply(pts_model)
+    ``jacobian``), and depths. ``pose`` may be a bare ``(R, t)`` pair (hot loops skip the
+    :class:`Pose` checks)."""
+    R, t = (pose.R, pose.t) if isinstance(pose, Pose) else pose
+    Xc = np.asarray(pts_model, dtype=np.float64) @ R.T + t
     X, Y, Z = Xc[:, 0], Xc[:, 1], np.maximum(Xc[:, 2], 1e-6)
     fx, fy, s = camera.fx, camera.fy, camera.K[0, 1]
     u = fx * X / Z + s * Y / Z + camera.cx
@@ -86,7 +89,7 @@ def project_with_jacobian(camera: Camera, pose: Pose, pts_model: np.ndarray, jac
     dP[:, 1, 1] = fy / Z
     dP[:, 1, 2] = -fy * Y / Z**2
     # dXc/dw = -[Xc - t]x, dXc/dv = I
-    r = Xc - pose.t
+    r = Xc - t
     dX = np.zeros((len(Xc), 3, 6))
     dX[:, 0, 1], dX[:, 0, 2] = r[:, 2], -r[:, 1]
     dX[:, 1, 0], dX[:, 1, 2] = -r[:, 2], r[:, 0]
