@@ -81,7 +81,8 @@ def test_each_source_matches_a_contour_to_itself_moved(renderer, camera, lmo_mod
     assert np.all((m.quality > 0) & (m.quality <= 1))
 
 
-def test_prosac_drops_outliers(renderer, camera, lmo_models):
+@pytest.mark.parametrize("local_optimization", [True, False])
+def test_prosac_drops_outliers(renderer, camera, lmo_models, local_optimization):
     model = lmo_models[1]
     pose = _truth(camera)
     c = model_contour(renderer, camera, model, pose, 120)
@@ -91,7 +92,7 @@ def test_prosac_drops_outliers(renderer, camera, lmo_models):
     img[bad] += rng.uniform(20, 60, (30, 2)) * rng.choice([-1, 1], (30, 2))
     q = np.where(np.isin(np.arange(120), bad), 0.2, 0.9)
     m = Matches(np.arange(120), np.arange(120), q)
-    kept = prosac_inliers(m, c.points_3d, img, camera, _turned(pose, 5))
+    kept = prosac_inliers(m, c.points_3d, img, camera, _turned(pose, 5), local_optimization=local_optimization)
     assert len(set(kept.model_idx) & set(bad)) <= 2
     assert len(kept) >= 70
 

@@ -185,3 +185,18 @@ def test_icosphere_viewpoints(level, full, upper):
     np.fill_diagonal(cos, -1)
     nn = np.degrees(np.arccos(cos.max(axis=1)))
     assert nn.max() / nn.min() < 1.35
+
+
+def test_so3_left_jacobian_and_its_inverse():
+    from scipy.optimize import approx_fprime
+
+    from finepose.geometry.pose import rotation_exp, rotation_log, so3_left_jacobian, so3_left_jacobian_inverse
+
+    rng = np.random.default_rng(5)
+    for w in [np.zeros(3), 1e-8 * rng.normal(size=3), rng.normal(size=3), (np.pi - 1e-4) * np.array([0.0, 0.6, 0.8])]:
+        np.testing.assert_allclose(so3_left_jacobian_inverse(w) @ so3_left_jacobian(w), np.eye(3), atol=1e-6)
+    w = 0.7 * rng.normal(size=3)
+    # exp(w + d) exp(w)^T = exp(J(w) d): the log of it, differentiated at d = 0.
+    num = np.array([approx_fprime(np.zeros(3), lambda d, i=i: rotation_log(rotation_exp(w + d) @ rotation_exp(w).T)[i], 1e-7)
+                    for i in range(3)])
+    np.testing.assert_allclose(so3_left_jacobian(w), num, atol=1e-5)

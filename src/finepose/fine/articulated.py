@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from finepose.errors import FineposeError
 from finepose.estimate import Estimate
 from finepose.geometry.camera import Camera
-from finepose.geometry.pose import Pose, rotation_exp, rotation_log
+from finepose.geometry.pose import Pose, rotation_exp, rotation_log, so3_left_jacobian, so3_left_jacobian_inverse
 from finepose.geometry.projection import backproject
 from finepose.models.articulated import ArticulatedModel
 from finepose.render.contour import _oriented, _outer_boundary, pixel_values, resample_closed, tangent_angles
@@ -101,7 +101,9 @@ def link_anchors(camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping
     and the observed contour of the evidence ``ev`` (thesis §3.2.2 per link): the source(s)
     match the whole contours (``bhog``, ``shape-context``, ``chamfer`` or ``ensemble``), then
     PROSAC keeps, link by link, the matches consistent with one rigid pose of that link (each
-    link is rigid; the object as a whole is not), and for ``ensemble`` the k-means agreement
+    link is rigid; the object as a whole is not; without USAC's local optimisation: on synthetic
+    scenes with oracle masks success 0.668 -> 0.664, AR_MSPD 0.929 -> 0.930, 0.67 -> 0.54 s per
+    object median; on the separate set 0.688 -> 0.680, 0.907 -> 0.912), and for ``ensemble`` the k-means agreement
     picks among the sources. Returns (link index (K,), link-frame points (K, 3), image points
     (K, 2)), or None with fewer than 4."""
     from finepose.fine.ensemble import SOURCES, ensemble_matches, prosac_inliers, source_matches
@@ -116,7 +118,7 @@ def link_anchors(camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping
     kept: dict[str, Matches] = {}
     for name in (SOURCES if features == "ensemble" else (features,)):
         m = source_matches(name, c.points, c.tangents, ip, iang, m_ok, i_ok)
-        parts = [prosac_inliers(m.subset(c.link[m.model_idx] == k), c.p_link, ip, camera, link_pose[k])
+        parts = [prosac_inliers(m.subset(c.link[m.model_idx] == k), c.p_link, ip, camera, link_pose[k], local_optimization=False)
                  for k in range(len(model.links)) if np.any(c.link[m.model_idx] == k)]
         kept[name] = Matches(*(np.concatenate([getattr(p, f) for p in parts]) if parts else np.zeros(0, int)
                                for f in ("model_idx", "image_idx", "quality")))
@@ -143,40 +145,27 @@ def silhouette_iou_articulated(renderer: Renderer, camera: Camera, model: Articu
     return float(np.logical_and(sil, mask).sum() / union) if union else 0.0
 
 
-def _left_jacobian(w: np.ndarray) -> np.ndarray:
-    """SO(3) left Jacobian: ``exp(w + d) = exp(J(w) d) exp(w)`` to first order in ``d``."""
-    theta = float(np.sqrt(w @ w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta < 1e-6:
-        return np.eye(3) + 0.5 * K + (K @ K) / 6.0
-    return np.eye(3) + ((1.0 - np.cos(theta)) / theta**2) * K + ((theta - np.sin(theta)) / theta**3) * (K @ K)
-
-
 def _model_points(model: ArticulatedModel, q: np.ndarray, link: np.ndarray, p_link: np.ndarray,
                   jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Model-frame positions (N, 3) of link-frame points ``p_link`` of links ``link`` at joint
     values ``q``, and with ``jacobian`` their derivatives by the joint values (N, 3, nq): a revolute
     joint turns every point of the links after it about its axis, a prismatic one slides them."""
-    T = model.link_transforms(model.q_dict(q))
-    X = np.empty_like(p_link, dtype=np.float64)
-    for k, lk in enumerate(model.links):
-        sel = link == k
-        if sel.any():
-            X[sel] = p_link[sel] @ T[lk][:3, :3].T + T[lk][:3, 3]
+    links = model.link_transforms_array(q)
+    T = links[link]
+    X = np.einsum("nij,nj->ni", T[:, :3, :3], p_link) + T[:, :3, 3]
     if not jacobian:
         return X, None
+    moves = model.joint_moves()[:, link]
     dX = np.zeros((len(X), 3, len(model.joints)))
-    index = {lk: k for k, lk in enumerate(model.links)}
     for jn, j in enumerate(model.joints):
-        frame = T[j.parent] @ j.origin  # the joint's frame at value 0; its motion keeps the axis
+        frame = links[model.links.index(j.parent)] @ j.origin  # the joint's frame at value 0; its motion keeps the axis
         axis = frame[:3, :3] @ j.axis
-        moved = np.zeros(len(model.links), bool)
-        for k, lk in enumerate(model.links):  # root first: a link moves when its parent's joint or any above does
-            pj = model.parent_of.get(lk)
-            moved[k] = pj is not None and (pj is j or moved[index[pj.parent]])
-        sel = moved[link]
+        sel = moves[jn]
         if j.type == "revolute":
-            dX[sel, :, jn] = np.cross(axis, X[sel] - frame[:3, 3])
+            v = X[sel] - frame[:3, 3]
+            dX[sel, 0, jn] = axis[1] * v[:, 2] - axis[2] * v[:, 1]
+            dX[sel, 1, jn] = axis[2] * v[:, 0] - axis[0] * v[:, 2]
+            dX[sel, 2, jn] = axis[0] * v[:, 1] - axis[1] * v[:, 0]
         else:
             dX[sel, :, jn] = axis
     return X, dX
@@ -191,53 +180,48 @@ def _round_problem(camera: Camera, model: ArticulatedModel, base_pose: Pose, fix
     anchors' reprojection errors (u and v), and the prior on the initial pose."""
     from finepose.fine.lm_icp import project_with_jacobian
 
+    n = len(link)
+    if anchors is not None:  # one kinematic and projection pass for both point sets
+        link, p_link = np.concatenate([link, anchors[0]]), np.concatenate([p_link, anchors[1]])
+
     def parts(x: np.ndarray, jac: bool):
         R, t = _apply(base_pose, x[:6])
         q = x[6:] if fixed_q is None else fixed_q
-        sets = [(link, p_link)] + ([(anchors[0], anchors[1])] if anchors is not None else [])
-        out = []
-        for lk, pl in sets:
-            X, dX = _model_points(model, q, lk, pl, jac and fixed_q is None)
-            uv, J, _ = project_with_jacobian(camera, (R, t), X, jac)
-            out.append((uv, J, dX))
-        return out, R, t
+        X, dX = _model_points(model, q, link, p_link, jac and fixed_q is None)
+        uv, J, _ = project_with_jacobian(camera, (R, t), X, jac)
+        return uv, J, dX, R, t
 
     def residuals(x: np.ndarray) -> np.ndarray:
-        out, R, t = parts(x, False)
-        r = [weight * np.einsum("ij,ij->i", out[0][0] - tgt, nrm)]
+        uv, _, _, R, t = parts(x, False)
+        d = uv[:n] - tgt
+        r = [weight * (d[:, 0] * nrm[:, 0] + d[:, 1] * nrm[:, 1])]
         if anchors is not None:
-            r.append(w_anchor * (out[1][0] - anchors[2]).ravel())
+            r.append(w_anchor * (uv[n:] - anchors[2]).ravel())
         if prior is not None:
             # Prior on the initial pose (not the round's start), on rotation and translation.
             r.append(np.concatenate([rotation_log(R @ init_pose.R.T), t - init_pose.t]) / prior / np.sqrt(2.0))
         return np.concatenate(r)
 
     def jacobian(x: np.ndarray) -> np.ndarray:
-        out, R, t = parts(x, True)
-        Jl = _left_jacobian(x[:3])
-
-        def rows(J, dX):  # J (N, 2, 6) by the left update at (R, t); dX (N, 3, nq) or None
-            blocks = [J[:, :, :3] @ Jl, J[:, :, 3:]]
-            if dX is not None:
-                blocks.append(np.einsum("nij,jk,nkq->niq", J[:, :, 3:], R, dX))
-            return np.concatenate(blocks, axis=2)
-
-        uv, J, dX = out[0]
-        blocks = [weight[:, None] * np.einsum("ni,nik->nk", nrm, rows(J, dX))]
+        uv, J, dX, R, t = parts(x, True)
+        # Rows (N, 2, len(x)): J is by the left update at (R, t), then the chain to x.
+        m = len(J)
+        Jt = J[:, :, 3:]
+        blocks = [(J[:, :, :3].reshape(-1, 3) @ so3_left_jacobian(x[:3])).reshape(m, 2, 3), Jt]
+        if dX is not None:
+            JR = (Jt.reshape(-1, 3) @ R).reshape(m, 2, 3)
+            blocks.append(JR[:, :, 0, None] * dX[:, None, 0] + JR[:, :, 1, None] * dX[:, None, 1] + JR[:, :, 2, None] * dX[:, None, 2])
+        rows = np.concatenate(blocks, axis=2)
+        out = [weight[:, None] * (nrm[:, 0, None] * rows[:n, 0] + nrm[:, 1, None] * rows[:n, 1])]
         if anchors is not None:
-            uv, J, dX = out[1]
-            blocks.append(w_anchor * rows(J, dX).reshape(-1, len(x)))
+            out.append(w_anchor * rows[n:].reshape(-1, len(x)))
         if prior is not None:
             Jp = np.zeros((6, len(x)))
-            h = 1e-6
-            for k in range(3):  # the rotation prior's derivative, numerically (three logs)
-                e = np.zeros(3)
-                e[k] = h
-                Jp[:3, k] = (rotation_log(rotation_exp(x[:3] + e) @ base_pose.R @ init_pose.R.T)
-                             - rotation_log(rotation_exp(x[:3] - e) @ base_pose.R @ init_pose.R.T)) / (2 * h)
+            # d log(exp(w) M) / dw = Jl^-1(log(exp(w) M)) Jl(w)
+            Jp[:3, :3] = so3_left_jacobian_inverse(rotation_log(R @ init_pose.R.T)) @ so3_left_jacobian(x[:3])
             Jp[3:, 3:6] = np.eye(3)
-            blocks.append(Jp / prior[:, None] / np.sqrt(2.0))
-        return np.vstack(blocks)
+            out.append(Jp / prior[:, None] / np.sqrt(2.0))
+        return np.vstack(out)
 
     return residuals, jacobian
 
@@ -360,6 +344,7 @@ def refine_articulated(
     rigid_rounds: int = 0,
     restart_below: float = 0.95,
     restart_deg: float = 30.0,
+    restart_from: str = "start",
     segment_rounds: int = 2,
     outside_falloff: float = 2.0,
     joint_step_deg: float | None = 10.0,
@@ -464,6 +449,8 @@ def refine_articulated(
     else:
         best = _align(image, camera, model, init_pose, q0, *args)
     pose0, q_start = starts[start]
+    if restart_from == "best" and best.ok:
+        pose0, q_start = best.pose, dict(best.extra["joints"])
     if joints and model.joints and best.ok and best.score < restart_below:
         for j in model.joints:
             step = np.radians(restart_deg) if j.type == "revolute" else 0.2 * (j.upper - j.lower)

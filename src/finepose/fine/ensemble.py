@@ -14,11 +14,14 @@ SOURCES = FEATURES[:-1]  # the single sources the ensemble combines
 
 def prosac_inliers(
     matches: Matches, model_3d: np.ndarray, image_pts: np.ndarray, camera: Camera, init_pose: Pose,
-    reproj_px: float = 6.0, max_turn_deg: float = 35.0,
+    reproj_px: float = 6.0, max_turn_deg: float = 35.0, local_optimization: bool = True,
 ) -> Matches:
     """Matches consistent with one rigid pose, by PROSAC (OpenCV's USAC PnP, samples drawn from the
     best-quality matches first). A consensus pose far from ``init_pose`` is taken for a degenerate
-    fit (contour points are nearly coplanar) and the inliers are then judged at ``init_pose``."""
+    fit (contour points are nearly coplanar) and the inliers are then judged at ``init_pose``.
+    ``local_optimization=False`` drops USAC's local optimisation of the consensus (and with it the
+    initial-pose guess, which only that uses): about 1.6 instead of 7 ms for 70 matches, for the
+    articulated anchors' many small per-link sets."""
     import cv2
 
     if len(matches) < 6:
@@ -30,10 +33,13 @@ def prosac_inliers(
     rvec0 = cv2.Rodrigues(init_pose.R)[0]
     inl = None
     try:
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            obj, img, camera.K, None, rvec0.copy(), init_pose.t.reshape(3, 1).copy(), useExtrinsicGuess=True,
-            iterationsCount=200, reprojectionError=float(reproj_px), confidence=0.99, flags=cv2.USAC_PROSAC,
-        )
+        if local_optimization:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(
+                obj, img, camera.K, None, rvec0.copy(), init_pose.t.reshape(3, 1).copy(), useExtrinsicGuess=True,
+                iterationsCount=200, reprojectionError=float(reproj_px), confidence=0.99, flags=cv2.USAC_PROSAC,
+            )
+        else:
+            ok, _, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, camera.K, None, params=_prosac_without_lo(reproj_px))
         if ok:
             R = cv2.Rodrigues(rvec)[0]
             turn = np.degrees(np.arccos(np.clip((np.trace(R @ init_pose.R.T) - 1) / 2, -1, 1)))
@@ -48,6 +54,15 @@ def prosac_inliers(
         keep = err <= np.percentile(err, 60)
         return m.subset(keep)
     return m.subset(np.sort(inl.ravel()))
+
+
+def _prosac_without_lo(reproj_px: float):
+    import cv2
+
+    p = cv2.UsacParams()
+    p.sampler, p.score, p.loMethod = cv2.SAMPLING_PROSAC, cv2.SCORE_METHOD_MSAC, cv2.LOCAL_OPTIM_NULL
+    p.maxIterations, p.confidence, p.threshold = 200, 0.99, float(reproj_px)
+    return p
 
 
 def source_matches(name: str, model_pts, model_ang, image_pts, image_ang, model_ok, image_ok) -> Matches:

@@ -20,15 +20,39 @@ def nearest_rotation(M: np.ndarray) -> np.ndarray:
     return U @ D @ Vt
 
 
+def skew(w: np.ndarray) -> np.ndarray:
+    """The 3x3 matrix ``[w]x`` with ``[w]x v = w x v``."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
 def rotation_exp(w: np.ndarray) -> np.ndarray:
     """Rotation matrix of a rotation vector ``w`` (3,), radians (Rodrigues; a closed form that hot
     loops call far faster than SciPy's ``Rotation``)."""
     w = np.asarray(w, dtype=np.float64)
     theta = float(np.sqrt(w @ w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    K = skew(w)
     if theta < 1e-8:
         return np.eye(3) + K + 0.5 * (K @ K)
     return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta**2) * (K @ K)
+
+
+def so3_left_jacobian(w: np.ndarray) -> np.ndarray:
+    """Left Jacobian of SO(3) at the rotation vector ``w`` (3,): ``exp(w + d) = exp(J(w) d) exp(w)``
+    to first order in ``d``."""
+    theta = float(np.sqrt(w @ w))
+    K = skew(w)
+    if theta < 1e-6:
+        return np.eye(3) + 0.5 * K + (K @ K) / 6.0
+    return np.eye(3) + ((1.0 - np.cos(theta)) / theta**2) * K + ((theta - np.sin(theta)) / theta**3) * (K @ K)
+
+
+def so3_left_jacobian_inverse(w: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`so3_left_jacobian`: ``log(exp(d) exp(w)) = w + J^-1(w) d`` to first order."""
+    theta = float(np.sqrt(w @ w))
+    K = skew(w)
+    if theta < 1e-6:
+        return np.eye(3) - 0.5 * K + (K @ K) / 12.0
+    return np.eye(3) - 0.5 * K + (1.0 / theta**2 - 1.0 / (2.0 * theta * np.tan(0.5 * theta))) * (K @ K)
 
 
 def rotation_log(R: np.ndarray) -> np.ndarray:

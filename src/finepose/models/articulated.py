@@ -68,6 +68,17 @@ class ArticulatedModel:
 
     def __post_init__(self) -> None:
         self._by_name = {j.name: j for j in self.joints}
+        index = {lk: k for k, lk in enumerate(self.links)}
+        # moves[j, k]: joint j moves link k (k lies below j in the tree); links come root first.
+        self._moves = np.zeros((len(self.joints), len(self.links)), bool)
+        for jn, j in enumerate(self.joints):
+            for k, lk in enumerate(self.links):
+                pj = self.parent_of.get(lk)
+                self._moves[jn, k] = pj is not None and (pj is j or self._moves[jn, index[pj.parent]])
+        number = {id(j): n for n, j in enumerate(self.joints)}
+        # Per link: (parent link's index, joint, joint's index), None for the root.
+        self._chain = [None if (j := self.parent_of.get(lk)) is None else (index[j.parent], j, number[id(j)])
+                       for lk in self.links]
 
     # ---------------------------------------------------------------- configurations
     @property
@@ -98,15 +109,19 @@ class ArticulatedModel:
     # ---------------------------------------------------------------- kinematics
     def link_transforms(self, q: Mapping[str, float]) -> dict[str, np.ndarray]:
         """Every link's frame in the model (root) frame at configuration ``q`` (4x4, mm)."""
-        q = self.check_q(q)
-        T: dict[str, np.ndarray] = {}
-        for link in self.links:
-            j = self.parent_of.get(link)
-            if j is None:
-                T[link] = np.eye(4)
-            else:
-                T[link] = T[j.parent] @ j.origin @ j.motion(q[j.name])
+        return dict(zip(self.links, self.link_transforms_array(self.q_vector(self.check_q(q)))))
+
+    def link_transforms_array(self, q: np.ndarray) -> np.ndarray:
+        """The links' frames (L, 4, 4) in the order of ``links`` at the joint values ``q`` (nq,)
+        in the order of ``joints``; unchecked (hot loops)."""
+        T = np.empty((len(self.links), 4, 4))
+        for k, c in enumerate(self._chain):
+            T[k] = np.eye(4) if c is None else T[c[0]] @ c[1].origin @ c[1].motion(q[c[2]])
         return T
+
+    def joint_moves(self) -> np.ndarray:
+        """(nq, L) bool: joint ``j`` moves link ``k`` (``k`` lies below ``j``)."""
+        return self._moves
 
     def posed_links(self, q: Mapping[str, float]) -> list[tuple[str, ObjectModel, np.ndarray]]:
         """(link name, link model, link-to-model 4x4) for every link with geometry."""
