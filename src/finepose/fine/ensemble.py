@@ -19,9 +19,9 @@ def prosac_inliers(
     """Matches consistent with one rigid pose, by PROSAC (OpenCV's USAC PnP, samples drawn from the
     best-quality matches first). A consensus pose far from ``init_pose`` is taken for a degenerate
     fit (contour points are nearly coplanar) and the inliers are then judged at ``init_pose``.
-    ``local_optimization=False`` drops USAC's local optimisation of the consensus (and with it the
-    initial-pose guess, which only that uses): about 1.6 instead of 7 ms for 70 matches, for the
-    articulated anchors' many small per-link sets."""
+    ``local_optimization=False`` drops USAC's local optimisation of the consensus (OpenCV's
+    ``UsacParams`` form of the call, which takes no initial guess): about 1.6 instead of 7 ms for
+    70 matches, for the articulated anchors' many small per-link sets."""
     import cv2
 
     if len(matches) < 6:
