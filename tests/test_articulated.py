@@ -299,4 +299,3 @@ def test_refine_command_with_a_urdf(tmp_path, objects, renderer, camera):
     assert r.returncode == 0, r.stderr
     out = json.loads((tmp_path / "out" / "pose.json").read_text())
     assert abs(out["joints"]["hinge"] - 1.2) < np.radians(3) and (tmp_path / "out" / "overlay.png").is_file()
-

@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from finepose.errors import FineposeError
 from finepose.estimate import Estimate
 from finepose.geometry.camera import Camera
-from finepose.geometry.pose import Pose, rotation_exp, rotation_log, so3_left_jacobian, so3_left_jacobian_inverse
+from finepose.geometry.pose import Pose, rotation_exp, rotation_log, skew, so3_left_jacobian, so3_left_jacobian_inverse
 from finepose.geometry.projection import backproject
 from finepose.models.articulated import ArticulatedModel
 from finepose.render.contour import _oriented, _outer_boundary, pixel_values, resample_closed, tangent_angles
@@ -101,11 +101,11 @@ def link_anchors(camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping
     and the observed contour of the evidence ``ev`` (thesis §3.2.2 per link): the source(s)
     match the whole contours (``bhog``, ``shape-context``, ``chamfer`` or ``ensemble``), then
     PROSAC keeps, link by link, the matches consistent with one rigid pose of that link (each
-    link is rigid; the object as a whole is not; without USAC's local optimisation: on synthetic
-    scenes with oracle masks success 0.668 -> 0.664, AR_MSPD 0.929 -> 0.930, 0.67 -> 0.54 s per
-    object median; on the separate set 0.688 -> 0.680, 0.907 -> 0.912), and for ``ensemble`` the k-means agreement
+    link is rigid; the object as a whole is not), and for ``ensemble`` the k-means agreement
     picks among the sources. Returns (link index (K,), link-frame points (K, 3), image points
-    (K, 2)), or None with fewer than 4."""
+    (K, 2)), or None with fewer than 4. PROSAC runs without USAC's local optimisation here (on
+    synthetic scenes with oracle masks success 0.668 -> 0.664, AR_MSPD 0.929 -> 0.930, 0.67 ->
+    0.54 s per object median; on the separate set 0.688 -> 0.680, 0.907 -> 0.912)."""
     from finepose.fine.ensemble import SOURCES, ensemble_matches, prosac_inliers, source_matches
     from finepose.fine.features import Matches
 
@@ -157,17 +157,10 @@ def _model_points(model: ArticulatedModel, q: np.ndarray, link: np.ndarray, p_li
         return X, None
     moves = model.joint_moves()[:, link]
     dX = np.zeros((len(X), 3, len(model.joints)))
-    for jn, j in enumerate(model.joints):
-        frame = links[model.links.index(j.parent)] @ j.origin  # the joint's frame at value 0; its motion keeps the axis
-        axis = frame[:3, :3] @ j.axis
+    for jn, (j, frame) in enumerate(zip(model.joints, model.joint_frames_array(links))):
+        axis = frame[:3, :3] @ j.axis  # the joint's motion keeps its axis
         sel = moves[jn]
-        if j.type == "revolute":
-            v = X[sel] - frame[:3, 3]
-            dX[sel, 0, jn] = axis[1] * v[:, 2] - axis[2] * v[:, 1]
-            dX[sel, 1, jn] = axis[2] * v[:, 0] - axis[0] * v[:, 2]
-            dX[sel, 2, jn] = axis[0] * v[:, 1] - axis[1] * v[:, 0]
-        else:
-            dX[sel, :, jn] = axis
+        dX[sel, :, jn] = (X[sel] - frame[:3, 3]) @ skew(axis).T if j.type == "revolute" else axis
     return X, dX
 
 
@@ -344,7 +337,6 @@ def refine_articulated(
     rigid_rounds: int = 0,
     restart_below: float = 0.95,
     restart_deg: float = 30.0,
-    restart_from: str = "start",
     segment_rounds: int = 2,
     outside_falloff: float = 2.0,
     joint_step_deg: float | None = 10.0,
@@ -449,8 +441,6 @@ def refine_articulated(
     else:
         best = _align(image, camera, model, init_pose, q0, *args)
     pose0, q_start = starts[start]
-    if restart_from == "best" and best.ok:
-        pose0, q_start = best.pose, dict(best.extra["joints"])
     if joints and model.joints and best.ok and best.score < restart_below:
         for j in model.joints:
             step = np.radians(restart_deg) if j.type == "revolute" else 0.2 * (j.upper - j.lower)

@@ -30,12 +30,11 @@ def prosac_inliers(
     m = matches.subset(order)
     obj = np.ascontiguousarray(model_3d[m.model_idx], dtype=np.float64).reshape(-1, 1, 3)
     img = np.ascontiguousarray(image_pts[m.image_idx], dtype=np.float64).reshape(-1, 1, 2)
-    rvec0 = cv2.Rodrigues(init_pose.R)[0]
     inl = None
     try:
         if local_optimization:
             ok, rvec, tvec, inl = cv2.solvePnPRansac(
-                obj, img, camera.K, None, rvec0.copy(), init_pose.t.reshape(3, 1).copy(), useExtrinsicGuess=True,
+                obj, img, camera.K, None, cv2.Rodrigues(init_pose.R)[0], init_pose.t.reshape(3, 1).copy(), useExtrinsicGuess=True,
                 iterationsCount=200, reprojectionError=float(reproj_px), confidence=0.99, flags=cv2.USAC_PROSAC,
             )
         else:

@@ -79,6 +79,8 @@ class ArticulatedModel:
         # Per link: (parent link's index, joint, joint's index), None for the root.
         self._chain = [None if (j := self.parent_of.get(lk)) is None else (index[j.parent], j, number[id(j)])
                        for lk in self.links]
+        self._joint_parent = np.array([index[j.parent] for j in self.joints], int)
+        self._joint_origins = np.array([j.origin for j in self.joints], float).reshape(-1, 4, 4)
 
     # ---------------------------------------------------------------- configurations
     @property
@@ -118,6 +120,11 @@ class ArticulatedModel:
         for k, c in enumerate(self._chain):
             T[k] = np.eye(4) if c is None else T[c[0]] @ c[1].origin @ c[1].motion(q[c[2]])
         return T
+
+    def joint_frames_array(self, links: np.ndarray) -> np.ndarray:
+        """Every joint's frame (nq, 4, 4) at value 0 in the model frame, given the links' frames
+        (L, 4, 4) from :meth:`link_transforms_array` (its own value moves the child, not the frame)."""
+        return links[self._joint_parent] @ self._joint_origins
 
     def joint_moves(self) -> np.ndarray:
         """(nq, L) bool: joint ``j`` moves link ``k`` (``k`` lies below ``j``)."""
