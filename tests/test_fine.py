@@ -399,3 +399,31 @@ def test_appearance_ranks_starts_whose_outlines_tie(renderer, camera):
         est = refine(image, camera, model, first, mask=res.mask > 0, other_starts=[other], features="none", hypotheses=False,
                      finalists=2, appearance=True)
         assert est.ok and M.rotation_error_deg(est.pose.R, truth.R) < 2.0
+
+
+def test_depth_search_recovers_the_apparent_size(renderer, camera, lmo_models):
+    """The duck at 1.2 m, its pose 3% too far (the outline moves by well under 2 px): the search
+    over the translation's scale finds the depth to 0.5% from the mask alone, keeping the
+    rotation and the projected centre; at the true depth it keeps the pose. Pixels marked hidden
+    do not count: a mask cut by an occluder there still gives the true depth."""
+    from finepose.fine.refine import depth_search
+
+    duck = lmo_models[9]
+    truth = _truth(camera, Viewpoint(60, 20, 5, 1200))
+    mask = _mask(renderer, camera, duck, truth)
+    far = Pose(truth.R, truth.t * 1.03)
+    pose, before, after = depth_search(renderer, camera, duck, far, mask)
+    assert after > before + 0.02
+    assert abs(pose.t[2] / truth.t[2] - 1) < 0.005
+    np.testing.assert_allclose(pose.R, truth.R)
+    np.testing.assert_allclose(pose.t / np.linalg.norm(pose.t), truth.t / np.linalg.norm(truth.t), atol=1e-12)
+    same, b, a = depth_search(renderer, camera, duck, truth, mask)
+    assert a == b and same is truth
+    ys, xs = np.nonzero(mask)
+    hidden = np.zeros_like(mask, bool)
+    hidden[:, int(np.median(xs)):] = True  # half of the object seen behind something
+    cut = mask & ~hidden
+    pose, _, told = depth_search(renderer, camera, duck, far, cut, hidden=hidden)
+    assert abs(pose.t[2] / truth.t[2] - 1) < 0.005 and told > 0.97
+    _, _, untold = depth_search(renderer, camera, duck, far, cut)  # the hidden half then counts against it
+    assert untold < 0.7

@@ -50,6 +50,35 @@ def silhouette_iou(renderer: Renderer, camera: Camera, model: ObjectModel, pose:
     return _window_iou(res, offset, mask)
 
 
+def depth_search(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, mask: np.ndarray,
+                 hidden: np.ndarray | None = None, span_frac: float = 0.05, steps: int = 9, halvings: int = 3) -> tuple[Pose, float, float]:
+    """The pose's translation scaled by the factor in ``[exp(-span_frac), exp(span_frac)]`` whose
+    silhouette best overlaps ``mask`` (IoU; pixels in ``hidden`` do not count): a grid of ``steps``
+    factors, then ``halvings`` rounds of the two neighbours at half the step. Scaling ``t`` keeps
+    the projected centre and the rotation as seen from the camera, so only the apparent size
+    changes — the direction a contour fit pins down least (a 1% depth error moves an outline at
+    1 m by a fraction of a pixel). Returns (pose, IoU at ``pose``, IoU at the result)."""
+    def iou_at(f: float) -> float:
+        res, offset = renderer.render_window(camera, model, Pose(pose.R, pose.t * f), margin_px=1)
+        return _window_iou(res, offset, mask, hidden)
+
+    factors = np.exp(np.linspace(-span_frac, span_frac, steps))
+    ious = [iou_at(float(f)) for f in factors]
+    base = ious[steps // 2] if steps % 2 else iou_at(1.0)  # an odd grid holds the pose itself
+    k = int(np.argmax(ious))
+    f_best, iou_best = float(factors[k]), ious[k]
+    step = float(factors[1] / factors[0]) if steps > 1 else 1.0
+    for _ in range(halvings):
+        step = np.sqrt(step)
+        for f in (f_best / step, f_best * step):
+            v = iou_at(f)
+            if v > iou_best:
+                f_best, iou_best = f, v
+    if iou_best <= base:
+        return pose, base, base
+    return Pose(pose.R, pose.t * f_best), base, iou_best
+
+
 def _fit(renderer, camera, model, pose, ev: Evidence, edges, n_points: int = 120):
     """(combined score, silhouette IoU with the evidence's mask, edge support, model contour or None)
     from one render: the combination ranks hypotheses and is the confidence reported; edge support
@@ -207,6 +236,8 @@ def refine(
     other_starts: Sequence[Pose | tuple[Pose, Mapping[str, float] | None]] = (),
     screen_iterations: int = 8,
     hypothesis_score: float = 0.8,
+    hypothesis_iou: float = 0.98,
+    depth_search_frac: float = 0.05,
     finalists: int = 1,
     appearance: bool = False,
     init_joints: Mapping[str, float] | None = None,
@@ -249,6 +280,15 @@ def refine(
         hypothesis_score: the hypotheses are tried only when the fit from the given start(s)
             scores below this (1: always), screened and finished the same way. (Synthetic LM-O
             scenes, oracle masks: 0.8 tries them for 30% of the objects and keeps their gain.)
+        hypothesis_iou: with a mask, the hypotheses are tried too when the fit's silhouette
+            covers the mask with an IoU below this (a true mask fits the true pose to ~0.99; the
+            fit score mixes in edge support, which rates near misses well). Chosen on a separate
+            synthetic LM-O set (189 targets, oracle masks): within 5 deg & 5 px 0.889 -> 0.921
+            at 0.98 (0.931 at 0.99, ~30% slower), no change in median time at 0.97-0.98.
+        depth_search_frac: with a mask, the final pose's depth is searched within +-this
+            fraction for the silhouette's best IoU with the mask (:func:`depth_search`; kept when
+            the IoU gains over 0.002); 0: off. Same set: ADD-S(0.1 d) 0.958 -> 0.979 at 0.05
+            (0.974 at 0.08), ~30 ms.
         init_uncertainty: ``(rotation deg, sideways x diameter, depth x z)``, one standard
             deviation of the initial pose's error, as a prior in LM-ICP; None for no prior. A
             refinement that fits the image (edges and mask) worse than the initial pose is
@@ -403,7 +443,7 @@ def refine(
             first = screen_and_finish(list(enumerate(primary)), anchored=True)
         if first is not None:
             results.append(first)
-        if variants and (first is None or first[0][0] < hypothesis_score):
+        if variants and (first is None or first[0][0] < hypothesis_score or (mask is not None and first[0][1] < hypothesis_iou)):
             more = screen_and_finish([(len(primary) + i, v) for i, v in enumerate(variants)], anchored=False)
             if more is not None:
                 results.append(more)
@@ -421,6 +461,12 @@ def refine(
             best_pose, best_fit, best_score, best_contour = fit.pose, fit, score, scored[3]
         info["round_scores"] = info.get("round_scores", []) + [score]
 
+    if mask is not None and depth_search_frac > 0 and best_fit is not None:
+        pose, iou_before, iou_after = depth_search(renderer, camera, model, best_pose, ev.mask, ev.hidden, depth_search_frac)
+        if iou_after > iou_before + 0.002:
+            scored = _fit(renderer, camera, model, pose, ev, edges, n_points)
+            info["depth_search"] = {"scale": float(pose.t[2] / best_pose.t[2]), "iou_before": iou_before, "iou_after": iou_after}
+            best_pose, best_score, best_contour = pose, scored[0], scored[3]
     info["init_score"] = init_score[0]
     if best_score < init_score[0] - 0.02:
         # The refinement explains the image worse than where it started: keep the start.
