@@ -427,3 +427,24 @@ def test_depth_search_recovers_the_apparent_size(renderer, camera, lmo_models):
     assert abs(pose.t[2] / truth.t[2] - 1) < 0.005 and told > 0.97
     _, _, untold = depth_search(renderer, camera, duck, far, cut)  # the hidden half then counts against it
     assert untold < 0.7
+
+
+def test_refine_restarts_when_the_silhouette_misses_the_mask(renderer, camera, lmo_models):
+    """With a mask, the restart hypotheses run when the first fit's silhouette IoU with the mask
+    is below ``hypothesis_iou`` (the fit-score gate held shut here), and only then."""
+    from finepose.fine.refine import silhouette_iou
+
+    duck = lmo_models[9]
+    truth = _truth(camera, Viewpoint(200, -30, 0, 900))
+    mask = _mask(renderer, camera, duck, truth)
+    start = _turned(truth, 15.0, shift=(5.0, 5.0, 45.0))
+    image = mask[..., None].repeat(3, 2).astype(np.uint8) * 200
+    kw = dict(mask=mask, features="none", hypothesis_score=0.0, depth_search_frac=0.0, renderer=renderer)
+    first = refine(image, camera, duck, start, hypothesis_iou=0.0, **kw)
+    assert first.ok and "restarts_tried" not in first.extra
+    iou = silhouette_iou(renderer, camera, duck.proxy(), first.pose, mask)
+    for gate in (iou - 0.01, iou + 0.01):
+        est = refine(image, camera, duck, start, hypothesis_iou=gate, **kw)
+        assert est.extra.get("restarts_tried", False) == (gate > iou)
+        if gate > iou:
+            assert est.score >= first.score - 1e-9  # the first fit stays among the results

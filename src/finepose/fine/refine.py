@@ -312,9 +312,13 @@ def refine(
             costs fine rotation accuracy).
 
     Returns:
-        :class:`~finepose.estimate.Estimate` with the pose, ``score`` (IoU of the rendered
-        silhouette with the object's mask, 0..1), RE and RMSE (normalised contour coordinates),
-        iterations, the error trace (px) and time; ``failed`` says why when no pose could be given.
+        :class:`~finepose.estimate.Estimate` with the pose, ``score`` (the fit: mean of the
+        rendered silhouette's IoU with the object's mask and the share of its outline that image
+        edges back, 0..1), RE and RMSE (normalised contour coordinates), iterations, the error
+        trace (px) and time; ``failed`` says why when no pose could be given. ``extra`` holds
+        ``start`` (which start won), ``restarts_tried`` (when the restart hypotheses ran),
+        ``depth_search`` (scale and IoU before / after, when it moved the pose), ``init_score``
+        and the feature ``matches`` kept per source.
     """
     from finepose.models.articulated import ArticulatedModel
 
@@ -444,6 +448,7 @@ def refine(
         if first is not None:
             results.append(first)
         if variants and (first is None or first[0][0] < hypothesis_score or (mask is not None and first[0][1] < hypothesis_iou)):
+            info["restarts_tried"] = True
             more = screen_and_finish([(len(primary) + i, v) for i, v in enumerate(variants)], anchored=False)
             if more is not None:
                 results.append(more)
