@@ -44,23 +44,26 @@ def _window_iou(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarr
     return float(inter / union) if union else 0.0
 
 
-def silhouette_iou(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, mask: np.ndarray) -> float:
-    """IoU of the model's rendered silhouette at ``pose`` with an observed mask (H, W)."""
+def silhouette_iou(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, mask: np.ndarray,
+                   hidden: np.ndarray | None = None) -> float:
+    """IoU of the model's rendered silhouette at ``pose`` with an observed mask (H, W); its pixels
+    in ``hidden`` (H, W bool, where other things are seen) do not count."""
     res, offset = renderer.render_window(camera, model, pose, margin_px=1)
-    return _window_iou(res, offset, mask)
+    return _window_iou(res, offset, mask, hidden)
 
 
 def depth_search(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, mask: np.ndarray,
-                 hidden: np.ndarray | None = None, span_frac: float = 0.05, steps: int = 9, halvings: int = 3) -> tuple[Pose, float, float]:
+                 hidden: np.ndarray | None = None, span_frac: float = 0.05, steps: int = 9, halvings: int = 3,
+                 min_gain: float = 0.0) -> tuple[Pose, float, float]:
     """The pose's translation scaled by the factor in ``[exp(-span_frac), exp(span_frac)]`` whose
     silhouette best overlaps ``mask`` (IoU; pixels in ``hidden`` do not count): a grid of ``steps``
     factors, then ``halvings`` rounds of the two neighbours at half the step. Scaling ``t`` keeps
     the projected centre and the rotation as seen from the camera, so only the apparent size
     changes — the direction a contour fit pins down least (a 1% depth error moves an outline at
-    1 m by a fraction of a pixel). Returns (pose, IoU at ``pose``, IoU at the result)."""
+    1 m by a fraction of a pixel). ``pose`` itself is returned unless the IoU gains more than
+    ``min_gain``. Returns (pose, IoU at ``pose``, IoU at the result)."""
     def iou_at(f: float) -> float:
-        res, offset = renderer.render_window(camera, model, Pose(pose.R, pose.t * f), margin_px=1)
-        return _window_iou(res, offset, mask, hidden)
+        return silhouette_iou(renderer, camera, model, Pose(pose.R, pose.t * f), mask, hidden)
 
     factors = np.exp(np.linspace(-span_frac, span_frac, steps))
     ious = [iou_at(float(f)) for f in factors]
@@ -74,7 +77,7 @@ def depth_search(renderer: Renderer, camera: Camera, model: ObjectModel, pose: P
             v = iou_at(f)
             if v > iou_best:
                 f_best, iou_best = f, v
-    if iou_best <= base:
+    if iou_best <= base + min_gain:
         return pose, base, base
     return Pose(pose.R, pose.t * f_best), base, iou_best
 
@@ -467,8 +470,9 @@ def refine(
         info["round_scores"] = info.get("round_scores", []) + [score]
 
     if mask is not None and depth_search_frac > 0 and best_fit is not None:
-        pose, iou_before, iou_after = depth_search(renderer, camera, model, best_pose, ev.mask, ev.hidden, depth_search_frac)
-        if iou_after > iou_before + 0.002:
+        pose, iou_before, iou_after = depth_search(renderer, camera, model, best_pose, ev.mask, ev.hidden, depth_search_frac,
+                                                   min_gain=0.002)
+        if pose is not best_pose:
             scored = _fit(renderer, camera, model, pose, ev, edges, n_points)
             info["depth_search"] = {"scale": float(pose.t[2] / best_pose.t[2]), "iou_before": iou_before, "iou_after": iou_after}
             best_pose, best_score, best_contour = pose, scored[0], scored[3]
