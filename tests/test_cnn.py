@@ -206,9 +206,11 @@ def test_checkpoint_roundtrip_fp16_and_bad_files(tmp_path):
         load_net(wrong)
 
 
-def test_resumed_training_equals_uninterrupted(tiny_bop, tmp_path):
+@pytest.mark.parametrize("optimizer", ["sgd", "adamw"])
+def test_resumed_training_equals_uninterrupted(tiny_bop, tmp_path, optimizer):
     ds = BopSegDataset(tiny_bop, "train")
-    cfg = dict(variant="vkn-hole", backbone="resnet18", lr=0.005, threads=1, checkpoint_every=1, **SMALL)
+    cfg = dict(variant="vkn-hole", backbone="resnet18", lr=0.005 if optimizer == "sgd" else 0.0005, optimizer=optimizer,
+               threads=1, checkpoint_every=1, **SMALL)
     full = train_seg(ds, tmp_path / "full.pt", TrainConfig(iterations=4, **cfg))
     assert full.complete and full.iteration == 4 and len(full.losses) == 4
     part = train_seg(ds, tmp_path / "part.pt", TrainConfig(iterations=2, **cfg))
@@ -220,6 +222,11 @@ def test_resumed_training_equals_uninterrupted(tiny_bop, tmp_path):
             assert torch.allclose(v, resumed.state_dict[k], atol=1e-4), k
     with pytest.raises(FineposeError, match="--restart"):
         train_seg(ds, tmp_path / "part.pt", TrainConfig(iterations=5, **{**cfg, "variant": "deconv"}))
+    other = "adamw" if optimizer == "sgd" else "sgd"
+    with pytest.raises(FineposeError, match=f"trained with --optimizer {optimizer}"):
+        train_seg(ds, tmp_path / "part.pt", TrainConfig(iterations=5, **{**cfg, "optimizer": other}))
+    with pytest.raises(FineposeError, match="--optimizer must be one of"):
+        TrainConfig(optimizer="adam")
 
 
 def test_training_fits_one_image(tiny_bop, tmp_path):

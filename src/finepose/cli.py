@@ -644,9 +644,12 @@ def train_seg_cmd(
     split: Optional[str] = typer.Option(None, "--split", help="Split folder or image list (default: train, else test)."),
     epochs: float = typer.Option(1.0, "--epochs", help="Passes over the data (unless --iterations)."),
     iterations: Optional[int] = typer.Option(None, "--iterations", help="Total SGD iterations."),
+    optimizer: str = typer.Option("sgd", "--optimizer", help="sgd (the thesis: momentum 0.9) or adamw."),
     lr: float = typer.Option(0.001, "--lr", help="Base learning rate (thesis: 0.001)."),
     lr_step: int = typer.Option(2000, "--lr-step", help="Divide the lr by 10 every this many iterations."),
     warmup: int = typer.Option(0, "--warmup", help="Iterations of linear lr warm-up from lr/10."),
+    weight_decay: float = typer.Option(0.0005, "--weight-decay", help="Weight decay (thesis: 0.0005; decoupled with adamw)."),
+    last_layer_lr_mult: float = typer.Option(10.0, "--last-layer-lr-mult", help="lr factor of the output layers (thesis: 10)."),
     batch_size: int = typer.Option(2, "--batch-size", help="Images per batch."),
     rois_per_image: int = typer.Option(128, "--rois-per-image", help="RoIs sampled per image."),
     min_side_px: int = typer.Option(480, "--min-side-px", help="Images are scaled to this short side."),
@@ -668,7 +671,8 @@ def train_seg_cmd(
     from finepose.cnn.train import TrainConfig, plot_losses, train_seg
     from finepose.data.io import write_json
 
-    cfg = TrainConfig(variant=variant, backbone=backbone, epochs=epochs, iterations=iterations, batch_size=batch_size,
+    cfg = TrainConfig(variant=variant, backbone=backbone, optimizer=optimizer, weight_decay=weight_decay,
+                      last_layer_lr_mult=last_layer_lr_mult, epochs=epochs, iterations=iterations, batch_size=batch_size,
                       rois_per_image=rois_per_image, lr=lr, lr_step=lr_step, warmup=warmup, min_side_px=min_side_px,
                       max_side_px=max_side_px, hflip=hflip, seed=seed, device=device, threads=threads,
                       time_budget_min=time_budget_min, keep_every=keep_every)

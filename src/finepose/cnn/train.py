@@ -17,6 +17,9 @@ from finepose.cnn.datasets import Sample, augment
 from finepose.errors import FineposeError
 
 
+OPTIMIZERS = ("sgd", "adamw")
+
+
 @dataclass
 class TrainConfig:
     """Training settings. Defaults are the thesis's schedule (Fast R-CNN's): 2 images per batch,
@@ -24,6 +27,8 @@ class TrainConfig:
     layers, momentum 0.9, weight decay 0.0005.
 
     Attributes:
+        optimizer: ``sgd`` (the thesis: momentum SGD) or ``adamw`` (Adam with decoupled weight
+            decay; ``momentum`` unused), the same lr schedule either way.
         iterations: total SGD steps (None: ``epochs`` passes over the data).
         time_budget_min: stop (with a checkpoint, resumable) after this many minutes of this run.
         warmup: iterations of linear lr ramp from lr/10 (0: none; helps from random weights).
@@ -34,6 +39,7 @@ class TrainConfig:
 
     variant: str = "deconv"
     backbone: str = "resnet18"
+    optimizer: str = "sgd"
     epochs: float = 1.0
     iterations: int | None = None
     batch_size: int = 2
@@ -63,6 +69,10 @@ class TrainConfig:
             raise FineposeError("--lr must be positive and --lr-step at least 1")
         if self.iterations is None and self.epochs <= 0:
             raise FineposeError("--epochs must be positive")
+        if self.optimizer not in OPTIMIZERS:
+            raise FineposeError(f"--optimizer must be one of {', '.join(OPTIMIZERS)}, got {self.optimizer!r}")
+        if self.weight_decay < 0 or self.last_layer_lr_mult <= 0:
+            raise FineposeError("--weight-decay must be >= 0 and --last-layer-lr-mult positive")
 
     def total_iterations(self, n_images: int) -> int:
         if self.iterations is not None:
@@ -116,6 +126,10 @@ def train_seg(dataset, out: str | Path, config: TrainConfig, init_weights: str |
         if (ck.spec.variant, ck.spec.backbone, ck.spec.class_names) != (spec.variant, spec.backbone, spec.class_names):
             raise FineposeError(f"{out}: holds a {ck.spec.variant}/{ck.spec.backbone} network for classes "
                                 f"{ck.spec.class_names}, not this run's; pass --restart to replace it")
+        was = ck.train_config.get("optimizer", "sgd")
+        if was != config.optimizer:
+            raise FineposeError(f"{out}: was trained with --optimizer {was}, not {config.optimizer}; "
+                                "resume with the same optimizer or pass --restart")
         load_state(net, ck, out)
         start, losses, opt_state = ck.iteration, ck.losses, ck.optimizer
     elif init_weights is not None:
@@ -124,7 +138,10 @@ def train_seg(dataset, out: str | Path, config: TrainConfig, init_weights: str |
     last = {id(p) for p in net.last_layers()}
     groups = [{"params": [p for p in net.parameters() if id(p) not in last], "mult": 1.0},
               {"params": [p for p in net.parameters() if id(p) in last], "mult": config.last_layer_lr_mult}]
-    opt = torch.optim.SGD(groups, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay)
+    if config.optimizer == "adamw":
+        opt = torch.optim.AdamW(groups, lr=config.lr, weight_decay=config.weight_decay)
+    else:
+        opt = torch.optim.SGD(groups, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay)
     if opt_state is not None:
         opt.load_state_dict(opt_state)
     total = config.total_iterations(len(dataset))
