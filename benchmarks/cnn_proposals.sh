@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # CNN region proposals (issue 7): the data, training runs and scores reported in the README.
-# Every step is a finepose command; run from the repository root (takes hours on 2 CPU cores).
+# Every step is a finepose command; run from the repository root (takes about 2.5 hours on 2 CPU
+# cores). The earlier SGD runs (README: "SGD" rows) are this script's version before the AdamW
+# commit in git history.
 set -euo pipefail
 F=".venv/bin/finepose"
 D=${CNN_WORK:-/tmp}
 LMO=../shared/data/lmo
-COMMON="--lr 0.01 --warmup 200 --lr-step 1600 --min-side-px 384 --max-side-px 512 --threads 1"
+COMMON="--optimizer adamw --lr 0.0003 --warmup 200 --weight-decay 0.01 --last-layer-lr-mult 1 --min-side-px 384 --max-side-px 512 --threads 1"
 
 # Data: 1200 training images (seed 1), 30 validation images (seed 2) for crf-tune, and the
 # held-out test set (seed 0, 100 images: the one the pose benchmarks use).
@@ -14,28 +16,25 @@ COMMON="--lr 0.01 --warmup 200 --lr-step 1600 --min-side-px 384 --max-side-px 51
 [ -d $D/synth_lmo ] || $F synth --models $LMO/models --out $D/synth_lmo --scenes 20 --images-per-scene 5
 
 mkdir -p $D/cnn_runs $D/cnn_eval
-# The shipped network (run in parallel with the two below, one thread each, on 2 cores);
-# its checkpoint at iteration 300 is the table's deconv row (copied when reached).
+# The shipped network (one thread, about 2 CPU-hours), beside the Table 4.1 runs on the other core:
+# each variant for 300 iterations (deconv's 300-iteration network is the same run stopped there:
+# the schedule is the same up to iteration 1800).
 $F train-seg $D/cnn_train --out $D/cnn_runs/deconv_resnet18.pt --variant deconv --backbone resnet18 \
-   --iterations 2400 --keep-every 300 --time-budget-min 92 $COMMON &
+   --iterations 2200 --lr-step 1800 --keep-every 500 --time-budget-min 120 $COMMON &
+$F train-seg $D/cnn_train --out $D/cnn_runs/deconv300_resnet18.pt --variant deconv --backbone resnet18 --iterations 300 $COMMON
 for v in vkn-hole vkn-hole-skip; do
-  $F train-seg $D/cnn_train --out $D/cnn_runs/${v}_resnet18.pt --variant $v --backbone resnet18 --iterations 300 \
-     --time-budget-min 30 $COMMON
+  $F train-seg $D/cnn_train --out $D/cnn_runs/${v}_resnet18.pt --variant $v --backbone resnet18 --iterations 300 $COMMON
 done
-wait
 
 # The table (300 iterations each), CRF settings tuned on the validation split with the deconv row.
-$F crf-tune $D/cnn_val --weights $D/cnn_runs/deconv_resnet18.it00300.pt --out $D/cnn_eval/crf_deconv300.json --max-images 30
-$F eval-seg $D/synth_lmo --weights $D/cnn_runs/deconv_resnet18.it00300.pt --weights $D/cnn_runs/vkn-hole_resnet18.pt \
+$F crf-tune $D/cnn_val --weights $D/cnn_runs/deconv300_resnet18.pt --out $D/cnn_eval/crf_deconv300.json --max-images 30
+$F eval-seg $D/synth_lmo --weights $D/cnn_runs/deconv300_resnet18.pt --weights $D/cnn_runs/vkn-hole_resnet18.pt \
    --weights $D/cnn_runs/vkn-hole-skip_resnet18.pt --crf-params $D/cnn_eval/crf_deconv300.json --out $D/cnn_eval/table300.json
+wait
 
-# The shipped network: the first run above was stopped at iteration 850 and resumed with a
-# 1100-iteration lr step (see src/finepose/cnn/weights/TRAINING.md); then exported and scored.
-$F train-seg $D/cnn_train --out $D/cnn_runs/deconv_resnet18.pt --variant deconv --backbone resnet18 \
-   --iterations 1400 --keep-every 300 --lr 0.01 --warmup 200 --lr-step 1100 --min-side-px 384 --max-side-px 512 --threads 2
+# The shipped network: exported (fp16) and scored.
 W=src/finepose/cnn/weights/lmo_deconv_resnet18.pt
 .venv/bin/python -c "from finepose.cnn.checkpoint import export_weights; export_weights('$D/cnn_runs/deconv_resnet18.pt', '$W')"
-mkdir -p $D/cnn_eval
 $F crf-tune $D/cnn_val --weights $W --out $D/cnn_eval/crf_final.json --max-images 30
 $F eval-seg $D/synth_lmo --weights $W --crf-params $D/cnn_eval/crf_final.json --out $D/cnn_eval/final_synth.json
 $F eval-seg $LMO --weights $W --out $D/cnn_eval/final_real.json
