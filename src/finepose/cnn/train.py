@@ -126,7 +126,7 @@ def train_seg(dataset, out: str | Path, config: TrainConfig, init_weights: str |
         if (ck.spec.variant, ck.spec.backbone, ck.spec.class_names) != (spec.variant, spec.backbone, spec.class_names):
             raise FineposeError(f"{out}: holds a {ck.spec.variant}/{ck.spec.backbone} network for classes "
                                 f"{ck.spec.class_names}, not this run's; pass --restart to replace it")
-        was = ck.train_config.get("optimizer", "sgd")
+        was = ck.train_config.get("optimizer", "sgd")  # checkpoints from before the option were all SGD
         if was != config.optimizer:
             raise FineposeError(f"{out}: was trained with --optimizer {was}, not {config.optimizer}; "
                                 "resume with the same optimizer or pass --restart")
