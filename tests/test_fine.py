@@ -448,3 +448,38 @@ def test_refine_restarts_when_the_silhouette_misses_the_mask(renderer, camera, l
         assert est.extra.get("restarts_tried", False) == (gate > iou)
         if gate > iou:
             assert est.score >= first.score - 1e-9  # the first fit stays among the results
+
+
+def test_local_rotation_starts_find_the_turn_back(renderer, camera, lmo_models):
+    """A pose 8 deg off about one of the icosphere's axes: among the turned poses the one turned
+    back is the truth itself, and it overlaps the true mask best."""
+    from finepose.fine.refine import local_rotation_starts
+    from finepose.geometry.viewpoint import icosphere_directions
+    from scipy.spatial.transform import Rotation
+
+    duck = lmo_models[9]
+    truth = _truth(camera, Viewpoint(60, 20, 5, 900))
+    mask = _mask(renderer, camera, duck, truth)
+    axis = icosphere_directions(0)[3]
+    off = Pose(Rotation.from_rotvec(np.radians(8.0) * axis).as_matrix() @ truth.R, truth.t)
+    starts = local_rotation_starts(renderer, camera, duck, off, mask, keep=3)
+    assert len(starts) == 3 and starts[0][0] > 0.99 and starts[0][0] >= starts[1][0] >= starts[2][0]
+    assert M.rotation_error_deg(starts[0][1].R, truth.R) < 1e-4
+
+
+def test_refine_local_search_runs_below_the_iou_gate_and_never_lowers_the_iou(renderer, camera, lmo_models):
+    """The local search runs when the best fit's IoU with the mask is below ``hypothesis_iou``
+    (here always), not when it is off; what it adds counts only with a better IoU."""
+    from finepose.fine.refine import silhouette_iou
+
+    duck = lmo_models[9]
+    truth = _truth(camera, Viewpoint(200, -30, 0, 900))
+    mask = _mask(renderer, camera, duck, truth)
+    start = _turned(truth, 15.0, shift=(5.0, 5.0, 45.0))
+    image = mask[..., None].repeat(3, 2).astype(np.uint8) * 200
+    kw = dict(mask=mask, features="none", hypotheses=False, depth_search_frac=0.0, renderer=renderer, hypothesis_iou=1.01)
+    off = refine(image, camera, duck, start, local_search_deg=(), **kw)
+    on = refine(image, camera, duck, start, **kw)
+    assert "local_search_tried" not in off.extra and on.extra["local_search_tried"]
+    iou = lambda e: silhouette_iou(renderer, camera, duck.proxy(), e.pose, mask)  # noqa: E731
+    assert iou(on) >= iou(off) - 1e-9

@@ -212,6 +212,25 @@ def _hypotheses(init: Pose, model: ObjectModel, spread_deg: float) -> list[Pose]
     return hyps
 
 
+def local_rotation_starts(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, mask: np.ndarray,
+                          hidden: np.ndarray | None = None, angles_deg: Sequence[float] = (8.0, 16.0), keep: int = 3,
+                          level: int = 0) -> list[tuple[float, Pose]]:
+    """The ``keep`` poses, of ``pose`` turned by each of ``angles_deg`` about each axis of an
+    icosphere (``level`` 0: 12 axes) through the model origin, whose silhouettes overlap ``mask``
+    best (IoU; pixels in ``hidden`` do not count), as (IoU, pose) best first: starts for another
+    alignment when a fit has stopped in a wrong basin of the contour cost."""
+    from finepose.geometry.viewpoint import icosphere_directions
+
+    scored = []
+    for a in angles_deg:
+        for axis in icosphere_directions(level):
+            dR = Rotation.from_rotvec(np.radians(a) * axis).as_matrix()
+            p = Pose(dR @ pose.R, pose.t)
+            scored.append((silhouette_iou(renderer, camera, model, p, mask, hidden), p))
+    scored.sort(key=lambda x: -x[0])
+    return scored[:keep]
+
+
 def refine(
     image: np.ndarray,
     camera: Camera,
@@ -241,6 +260,8 @@ def refine(
     hypothesis_score: float = 0.8,
     hypothesis_iou: float = 0.98,
     depth_search_frac: float = 0.05,
+    local_search_deg: Sequence[float] = (8.0, 16.0),
+    local_search_keep: int = 3,
     finalists: int = 1,
     appearance: bool = False,
     init_joints: Mapping[str, float] | None = None,
@@ -292,6 +313,15 @@ def refine(
             fraction for the silhouette's best IoU with the mask (:func:`depth_search`; kept when
             the IoU gains over 0.002); 0: off. Same set: ADD-S(0.1 d) 0.958 -> 0.979 at 0.05
             (0.974 at 0.08), ~30 ms.
+        local_search_deg, local_search_keep: with a mask, when the best fit so far (restarts
+            included) still covers the mask with an IoU below ``hypothesis_iou``, its pose turned
+            by each of these angles about 12 axes is scored by silhouette IoU and the best
+            ``local_search_keep`` are screened and finished like the restarts; their result counts
+            only if its IoU beats the fit's (:func:`local_rotation_starts`; () turns it off). It
+            reaches basins of the contour cost that the +-``spread_deg`` turns miss. Chosen on the
+            separate synthetic sets (oracle masks; LM-O 189 targets, YCB 214): ADD-S(0.1 d) 0.979
+            -> 0.974 / 0.930 -> 0.939, within 5 deg & 5 px 0.921 -> 0.931 / 0.827 -> 0.827, for
+            (8, 16) and 3 (6-12-18 deg, 12-24 deg or 5 kept: no better).
         init_uncertainty: ``(rotation deg, sideways x diameter, depth x z)``, one standard
             deviation of the initial pose's error, as a prior in LM-ICP; None for no prior. A
             refinement that fits the image (edges and mask) worse than the initial pose is
@@ -319,7 +349,9 @@ def refine(
         rendered silhouette's IoU with the object's mask and the share of its outline that image
         edges back, 0..1), RE and RMSE (normalised contour coordinates), iterations, the error
         trace (px) and time; ``failed`` says why when no pose could be given. ``extra`` holds
-        ``start`` (which start won), ``restarts_tried`` (when the restart hypotheses ran),
+        ``start`` (which start won: the given ones, the restarts, the local search's, counted in
+        that order), ``restarts_tried`` (when the restart hypotheses ran), ``local_search_tried``
+        (when the local search ran),
         ``depth_search`` (scale and IoU before / after, when it moved the pose), ``init_score``
         and the feature ``matches`` kept per source.
     """
@@ -457,6 +489,13 @@ def refine(
                 results.append(more)
         if not results:
             return failed("the model contour could not be matched to the image (it projects outside the view)")
+        top = max(results, key=lambda r: r[0][0])
+        if local_search_deg and mask is not None and top[0][1] < hypothesis_iou:
+            info["local_search_tried"] = True
+            starts = local_rotation_starts(renderer, camera, model, top[1].pose, ev.mask, ev.hidden, local_search_deg, local_search_keep)
+            more = screen_and_finish([(len(primary) + len(variants) + i, p) for i, (_, p) in enumerate(starts)], anchored=False)
+            if more is not None and more[0][1] > top[0][1]:
+                results.append(more)
         if len(results) == 1:
             scored, fit, k_best, _ = results[0]
         else:
