@@ -262,6 +262,7 @@ def refine(
     depth_search_frac: float = 0.05,
     local_search_deg: Sequence[float] = (8.0, 16.0),
     local_search_keep: int = 3,
+    local_search_margin: float = 0.0,
     finalists: int = 1,
     appearance: bool = False,
     init_joints: Mapping[str, float] | None = None,
@@ -313,15 +314,17 @@ def refine(
             fraction for the silhouette's best IoU with the mask (:func:`depth_search`; kept when
             the IoU gains over 0.002); 0: off. Same set: ADD-S(0.1 d) 0.958 -> 0.979 at 0.05
             (0.974 at 0.08), ~30 ms.
-        local_search_deg, local_search_keep: with a mask, when the best fit so far (restarts
-            included) still covers the mask with an IoU below ``hypothesis_iou``, its pose turned
-            by each of these angles about 12 axes is scored by silhouette IoU and the best
-            ``local_search_keep`` are screened and finished like the restarts; their result counts
-            only if its IoU beats the fit's (:func:`local_rotation_starts`; () turns it off). It
-            reaches basins of the contour cost that the +-``spread_deg`` turns miss. Chosen on the
-            separate synthetic sets (oracle masks; LM-O 189 targets, YCB 214): ADD-S(0.1 d) 0.979
-            -> 0.974 / 0.930 -> 0.939, within 5 deg & 5 px 0.921 -> 0.931 / 0.827 -> 0.827, for
-            (8, 16) and 3 (6-12-18 deg, 12-24 deg or 5 kept: no better).
+        local_search_deg, local_search_keep, local_search_margin: with a mask, when the best fit
+            so far (restarts included) still covers the mask with an IoU below ``hypothesis_iou``,
+            its pose turned by each of these angles about 12 axes is scored by silhouette IoU and
+            the best ``local_search_keep`` are screened like the restarts; the best screened is
+            finished only if its IoU is at least the fit's less ``local_search_margin``, and its
+            result counts only if its IoU beats the fit's (:func:`local_rotation_starts`; () turns
+            it off). It reaches basins of the contour cost that the +-``spread_deg`` turns miss.
+            Chosen on the separate synthetic sets (oracle masks; LM-O 189 targets, YCB 214):
+            ADD-S(0.1 d) 0.979 -> 0.974 / 0.930 -> 0.939, within 5 deg & 5 px 0.921 -> 0.931 /
+            0.827 -> 0.832, for (8, 16), 3 and 0 (6-12-18 deg, 12-24 deg or 5 kept: no better;
+            margin 0.01 or none: the same poses but one, finishing more often).
         init_uncertainty: ``(rotation deg, sideways x diameter, depth x z)``, one standard
             deviation of the initial pose's error, as a prior in LM-ICP; None for no prior. A
             refinement that fits the image (edges and mask) worse than the initial pose is
@@ -444,23 +447,26 @@ def refine(
             shade, grad = appearance_agreement(renderer, camera, model, pose, image, edges)
             return scored[0] + SHADING_RANK_WEIGHT * shade + GRADIENT_RANK_WEIGHT * grad
 
-        def screen_and_finish(cands: list[tuple[int, Pose]], anchored: bool):
+        def screen_and_finish(cands: list[tuple[int, Pose]], anchored: bool, min_screened_iou: float | None = None):
             """Each start aligned briefly, the best ``finalists`` finished, the best of those:
-            (fit, result, start index, rank) or None."""
+            (fit, result, start index, rank) or None (also when the best screened covers the mask
+            with an IoU below ``min_screened_iou``)."""
             nonlocal total_iters
             screened = []
             for k, start in cands:
                 r = attempt(start, screen_iterations, anchored)
                 if r is not None:
                     total_iters += r[1].iterations
-                    screened.append((ranked(r[0], r[1].pose), r[1], k))
+                    screened.append((ranked(r[0], r[1].pose), r[1], k, r[0][1]))
                     if k == 0 and rnd == 0:
                         info["matches"] = r[2]
             if not screened:
                 return None
             screened.sort(key=lambda x: -x[0])
+            if min_screened_iou is not None and screened[0][3] < min_screened_iou:
+                return None
             done = []
-            for _, fit, k in screened[:max(1, finalists)]:
+            for _, fit, k, _ in screened[:max(1, finalists)]:
                 fit = lm_icp(renderer, camera, model, fit.pose, dense, max_iterations=max_iterations, **icp)
                 total_iters += fit.iterations
                 scored = _fit(renderer, camera, model, fit.pose, ev, edges, n_points)
@@ -493,7 +499,8 @@ def refine(
         if local_search_deg and mask is not None and top[0][1] < hypothesis_iou:
             info["local_search_tried"] = True
             starts = local_rotation_starts(renderer, camera, model, top[1].pose, ev.mask, ev.hidden, local_search_deg, local_search_keep)
-            more = screen_and_finish([(len(primary) + len(variants) + i, p) for i, (_, p) in enumerate(starts)], anchored=False)
+            more = screen_and_finish([(len(primary) + len(variants) + i, p) for i, (_, p) in enumerate(starts)], anchored=False,
+                                     min_screened_iou=top[0][1] - local_search_margin)
             if more is not None and more[0][1] > top[0][1]:
                 results.append(more)
         if len(results) == 1:
