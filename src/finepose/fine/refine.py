@@ -19,6 +19,7 @@ from finepose.fine.features import Matches
 from finepose.fine.lm_icp import ImageEvidence, IcpResult, lm_icp
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose
+from finepose.geometry.viewpoint import icosphere_directions
 from finepose.models.object_model import ObjectModel
 from finepose.render.contour import contour_from_render, model_contour, pixel_values, tangent_angles
 from finepose.render.renderer import Renderer, default_renderer
@@ -219,14 +220,12 @@ def local_rotation_starts(renderer: Renderer, camera: Camera, model: ObjectModel
     icosphere (``level`` 0: 12 axes) through the model origin, whose silhouettes overlap ``mask``
     best (IoU; pixels in ``hidden`` do not count), as (IoU, pose) best first: starts for another
     alignment when a fit has stopped in a wrong basin of the contour cost."""
-    from finepose.geometry.viewpoint import icosphere_directions
-
+    axes = icosphere_directions(level)
+    turns = Rotation.from_rotvec(np.concatenate([np.radians(a) * axes for a in angles_deg])).as_matrix()
     scored = []
-    for a in angles_deg:
-        for axis in icosphere_directions(level):
-            dR = Rotation.from_rotvec(np.radians(a) * axis).as_matrix()
-            p = Pose(dR @ pose.R, pose.t)
-            scored.append((silhouette_iou(renderer, camera, model, p, mask, hidden), p))
+    for dR in turns:
+        p = Pose(dR @ pose.R, pose.t)
+        scored.append((silhouette_iou(renderer, camera, model, p, mask, hidden), p))
     scored.sort(key=lambda x: -x[0])
     return scored[:keep]
 
