@@ -302,6 +302,34 @@ def test_lm_icp_leaves_the_occluded_part_of_the_outline_free(renderer, camera, l
     assert M.mspd(symmetric.pose, truth, pts, camera.K) > 5.0
 
 
+@pytest.mark.parametrize("obj_id", [5, 6])
+def test_lm_icp_covers_a_mask_hemmed_in_by_objects_behind_it(renderer, camera, lmo_models, obj_id):
+    """Other objects border three quarters of the outline, so it is flagged as possibly hidden;
+    they lie behind, and the mask is whole. From a start 6% too far (the silhouette too small),
+    the flagged stretches that the silhouette leaves uncovered push it outwards
+    (``cover_occluded``) and the apparent size comes back; without that, the free quarter alone
+    holds the pose and the depth stays off."""
+    import cv2
+
+    model = lmo_models[obj_id]
+    truth = _truth(camera)
+    mask = _mask(renderer, camera, model, truth)
+    behind = (cv2.dilate(mask.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0) & ~mask
+    ys = np.nonzero(mask)[0]
+    behind[: int(ys.min() + 0.25 * np.ptp(ys))] = False  # the top quarter borders the background
+    ev = gather_evidence(mask, None, 120, occluders=behind)
+    assert 0.6 < ev.dense.occluded.mean() < 0.85
+    start = _turned(Pose(truth.R, truth.t * 1.06 + np.array([4.0, -3.0, 0.0])), 6.0, shift=(0.0, 0.0, 0.0))
+    prior = (np.radians(20.0), 0.15 * model.diameter_mm, 0.1 * start.t[2])
+    pts = model.eval_points()
+    fits = {cover: lm_icp(renderer, camera, model, start, ImageEvidence.from_contour(ev.dense, cover_occluded=cover),
+                          prior_sigma=prior, hidden=ev.hidden) for cover in (True, False)}
+    depth_err = {k: abs(f.pose.t[2] / truth.t[2] - 1.0) for k, f in fits.items()}
+    assert M.mspd(fits[True].pose, truth, pts, camera.K) < 1.0
+    assert depth_err[True] < 0.005
+    assert depth_err[False] > 0.01
+
+
 def test_box_aligned_pose_moves_the_projection_onto_the_box(camera, lmo_models):
     from finepose.fine.evidence import box_aligned_pose
     from finepose.geometry.projection import projected_box

@@ -35,6 +35,7 @@ class ImageEvidence:
     normals: np.ndarray   # (M, 2) unit, pointing out of the object
     occluded: np.ndarray  # (M,) bool
     angle_weight_px: float = 8.0
+    cover_occluded: bool = False  # the silhouette must cover the flagged stretches too (a trusted mask)
     tree: cKDTree = field(init=False, repr=False)
     free_idx: np.ndarray = field(init=False, repr=False)
 
@@ -47,11 +48,14 @@ class ImageEvidence:
         return np.column_stack([pts, a * np.cos(ang), a * np.sin(ang)])
 
     @classmethod
-    def from_contour(cls, c: Contour, angle_weight_px: float = 8.0) -> "ImageEvidence":
+    def from_contour(cls, c: Contour, angle_weight_px: float = 8.0, cover_occluded: bool = False) -> "ImageEvidence":
+        """``cover_occluded``: ``c`` is the outline of a mask that can be trusted whole (every
+        pixel in it is the object's), so the model's silhouette must reach even its stretches
+        flagged occluded (see :func:`lm_icp`)."""
         # For points ordered with positive signed area in (x, y) (y down), the outward normal is the
         # tangent turned by -90 deg in that frame: (t_y, -t_x).
         n = np.column_stack([np.sin(c.tangents), -np.cos(c.tangents)])
-        return cls(c.points, c.tangents, n, c.occluded, angle_weight_px)
+        return cls(c.points, c.tangents, n, c.occluded, angle_weight_px, cover_occluded)
 
     def match(self, pts: np.ndarray, ang: np.ndarray, max_dist: float) -> tuple[np.ndarray, np.ndarray]:
         """Index (into the dense contour) of each query point's oriented nearest neighbour, -1 where
@@ -206,7 +210,9 @@ def lm_icp(
     point, and every image contour point to its nearest model contour point. With
     ``occlusion_aware``, image contour points lying well inside the current silhouette are taken for
     occlusion boundaries (something in front cuts the object there) and pull nothing; the margin
-    shrinks as the fit converges.
+    shrinks as the fit converges. Image contour points flagged occluded pull nothing, unless
+    ``evidence.cover_occluded``: then those the silhouette leaves uncovered push its outline
+    outwards (never inwards).
 
     Args:
         anchors: optional ``(points_3d (K, 3) model frame, image_points (K, 2))`` correspondences
@@ -281,14 +287,19 @@ def lm_icp(
         if ok.sum() < 8:
             break
         q, n = img_pts[idx[ok]], img_n[idx[ok]]
-        # Image -> model: each free image point to its nearest model point (line of the model contour).
+        # Image -> model: each free image point to its nearest model point (line of the model
+        # contour). With ``cover_occluded`` also the flagged ones the silhouette leaves uncovered:
+        # the object may go on under the occluder there, but it cannot end short of what is seen,
+        # so they may push the outline outwards only.
         mtree = cKDTree(np.column_stack([uv, aw_img * np.cos(ang), aw_img * np.sin(ang)]))
-        fi = np.nonzero(free)[0]
+        pull = free | (~free_all & (sil.depth_inside(img_pts) < 0.5)) if evidence.cover_occluded else free
+        fi = np.nonzero(pull)[0]
         dq, jq = mtree.query(np.column_stack([img_pts[fi], aw_img * np.cos(evidence.tangents[fi]),
                                               aw_img * np.sin(evidence.tangents[fi])]), distance_upper_bound=gate)
         okq = np.isfinite(dq)
         jq = jq[okq]
         qi = img_pts[fi[okq]]
+        one_sided = ~free[fi[okq]]
         nm = np.column_stack([np.sin(ang[jq]), -np.cos(ang[jq])])
 
         # Each term: residuals and Jacobian at a pose, with correspondences fixed for this round.
@@ -316,6 +327,7 @@ def lm_icp(
             fm, fi_ = r_m > k_h, r_i > k_h
             w_m[fm] *= (k_h / r_m[fm]) ** outside_falloff
             w_i[fi_] *= (k_h / r_i[fi_]) ** outside_falloff
+        w_i[one_sided & (r_i > 0)] = 0.0
         terms.append((contour_m, w_m))
         if len(r_i):
             terms.append((contour_i, w_i))

@@ -262,6 +262,7 @@ def refine(
     local_search_deg: Sequence[float] = (8.0, 16.0),
     local_search_keep: int = 3,
     local_search_margin: float = 0.0,
+    cover_mask: bool = True,
     finalists: int = 1,
     appearance: bool = False,
     init_joints: Mapping[str, float] | None = None,
@@ -324,6 +325,15 @@ def refine(
             ADD-S(0.1 d) 0.979 -> 0.974 / 0.930 -> 0.939, within 5 deg & 5 px 0.921 -> 0.931 /
             0.827 -> 0.832, for (8, 16), 3 and 0 (6-12-18 deg, 12-24 deg or 5 kept: no better;
             margin 0.01 or none: the same poses but one, finishing more often).
+        cover_mask: with a mask, its outline pulls the silhouette outwards even along the
+            stretches flagged occluded (next to other things seen, or cut by the image border)
+            wherever the silhouette leaves the mask uncovered: the object may go on under what
+            hides it there, but it cannot end short of its visible pixels
+            (:class:`~finepose.fine.lm_icp.ImageEvidence` ``cover_occluded``). Without it those
+            stretches pull nothing, and a mask hemmed in by objects lying behind it holds the pose
+            by its few free stretches only. Chosen on the separate synthetic sets (oracle masks):
+            LM-O ADD-S(0.1 d) 0.974 -> 0.974, within 5 deg & 5 px 0.931 -> 0.921; YCB 0.939 ->
+            0.949, 0.832 -> 0.869.
         init_uncertainty: ``(rotation deg, sideways x diameter, depth x z)``, one standard
             deviation of the initial pose's error, as a prior in LM-ICP; None for no prior. A
             refinement that fits the image (edges and mask) worse than the initial pose is
@@ -427,7 +437,7 @@ def refine(
             except FineposeError:
                 break
             primary, variants = [best_pose], []
-        dense = ImageEvidence.from_contour(ev.dense)
+        dense = ImageEvidence.from_contour(ev.dense, cover_occluded=mask is not None and cover_mask)
         icp = dict(n_points=n_points, prior_sigma=prior, edges=edges if interior_edges else None, photo=photo,
                    box=box if (box_term and mask is None) else None, hidden=ev.hidden)
 
