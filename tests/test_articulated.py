@@ -218,6 +218,30 @@ def test_find_objects_with_an_articulated_object(objects, renderer, camera, lapt
     assert rec["objects"][0]["joints"]["hinge"] == pytest.approx(best.extra["joints"]["hinge"])
 
 
+def test_articulated_refinement_covers_a_mask_hemmed_in_by_objects_behind_it(objects, renderer, camera):
+    """As in the rigid case: other objects behind the laptop border three quarters of its outline
+    (flagged as possibly hidden); from 6% too far, the uncovered flagged stretches push the
+    silhouette out to the true size (``cover_mask``), and without that the depth stays off."""
+    import cv2
+
+    from finepose.fine.articulated import refine_articulated, render_articulated
+
+    m = objects["laptop"]
+    q = {m.joint_names[0]: 1.2}
+    truth = viewpoint_to_pose(Viewpoint(40.0, 35.0, 5.0, 700.0), ray=camera.pixel_rays([[330.0, 230.0]])[0])
+    res, _ = render_articulated(renderer, camera, m, truth, q, rgb=True)
+    mask = res.mask > 0
+    behind = (cv2.dilate(mask.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0) & ~mask
+    ys = np.nonzero(mask)[0]
+    behind[: int(ys.min() + 0.25 * np.ptp(ys))] = False  # the top quarter borders the background
+    start = Pose(truth.R, truth.t * 1.06 + np.array([4.0, -3.0, 0.0]))
+    depth_err = {}
+    for cover in (True, False):
+        est = refine_articulated(res.rgb, camera, m, start, q, mask=mask, occluders=behind, cover_mask=cover, features="none")
+        depth_err[cover] = abs(est.pose.t[2] / truth.t[2] - 1.0)
+    assert depth_err[True] < 0.005 and depth_err[False] > 0.02
+
+
 def test_link_anchors_keep_a_folded_ruler_from_a_wrong_fold(objects, renderer, camera):
     from finepose.evaluate.bench import perturb_pose
     from finepose.fine.articulated import refine_articulated, render_articulated

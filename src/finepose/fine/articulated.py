@@ -221,14 +221,15 @@ def _round_problem(camera: Camera, model: ArticulatedModel, base_pose: Pose, fix
 
 def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px,
            rigid_rounds, t0, outside_falloff: float = 2.0, joint_step_deg: float | None = 10.0, features: str = "none",
-           anchor_weight: float = 0.2) -> Estimate:
+           anchor_weight: float = 0.2, cover: bool = False) -> Estimate:
     """One alignment from (``init_pose``, ``q0``) on the evidence ``ev`` (see :func:`refine_articulated`)."""
+    import cv2
+
     from finepose.fine.lm_icp import ImageEvidence
 
     box = ev.box
     dense = ImageEvidence.from_contour(ev.dense)
-    img_pts = ev.sampled.points[~ev.sampled.occluded]
-    img_ang = ev.sampled.tangents[~ev.sampled.occluded]
+    flagged = ev.sampled.occluded
 
     nq = len(model.joints)
     lo = np.concatenate([np.full(6, -np.inf), [j.lower for j in model.joints]])
@@ -261,13 +262,22 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
         m_sel = np.nonzero(ok_m)[0][mi >= 0]
         m_tgt = dense.points[mi[mi >= 0]]
         m_nrm = dense.normals[mi[mi >= 0]]
-        # Image -> model: each observed point to its nearest model contour point.
+        # Image -> model: each observed point to its nearest model contour point; with ``cover``
+        # also the flagged ones outside the silhouette, which may only push it outwards (as in
+        # lm_icp: the object may go on under an occluder, not end short of its visible pixels).
+        use = ~flagged
+        if cover and flagged.any():
+            poly = c.points.astype(np.float32).reshape(-1, 1, 2)
+            fl = np.nonzero(flagged)[0]
+            use[fl] = [cv2.pointPolygonTest(poly, (float(x), float(y)), False) < 0 for x, y in ev.sampled.points[fl]]
+        img_pts, img_ang = ev.sampled.points[use], ev.sampled.tangents[use]
         tree = cKDTree(np.column_stack([c.points, 8.0 * np.cos(c.tangents), 8.0 * np.sin(c.tangents)]))
         dd, jj = tree.query(np.column_stack([img_pts, 8.0 * np.cos(img_ang), 8.0 * np.sin(img_ang)]), distance_upper_bound=gate)
         keep = np.isfinite(dd)
         i_src = jj[keep]
         i_tgt = img_pts[keep]
         i_nrm = np.column_stack([np.sin(img_ang[keep]), -np.cos(img_ang[keep])])
+        one_sided = np.concatenate([np.zeros(len(m_sel), bool), flagged[use][keep]])
         link = np.concatenate([c.link[m_sel], c.link[i_src]])
         p_link = np.concatenate([c.p_link[m_sel], c.p_link[i_src]])
         tgt = np.concatenate([m_tgt, i_tgt])
@@ -284,6 +294,7 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
         band = max(huber_px, 1.5 * 1.4826 * float(np.median(np.abs(r0))))  # the round's inlier band
         far = r0 > band
         w_out[far] = (band / r0[far]) ** (0.5 * outside_falloff)
+        w_out[one_sided & (r0 > 0)] = 0.0
 
         # The anchors (fixed from the start) guide the first rounds; their weight fades as the
         # contour's correspondences, re-found every round, take over.
@@ -346,6 +357,7 @@ def refine_articulated(
     features: str = "ensemble",
     anchor_weight: float = 0.2,
     unmasked_features: bool = False,
+    cover_mask: bool = True,
 ) -> Estimate:
     """Recover the pose and joint values of an articulated ``model`` in ``image`` from an initial
     pose and configuration (default: every joint at 0 or mid-range).
@@ -385,6 +397,9 @@ def refine_articulated(
     ``unmasked_features``: against a segmentation's outline they cost more than they gave (same
     scenes, no mask: success 0.324 -> 0.332, median joint error 4.6 -> 3.9 deg, but AR_MSPD
     0.617 -> 0.594 and 0.73 -> 1.47 s per object).
+
+    ``cover_mask``: with a mask, its outline stretches flagged occluded that the silhouette leaves
+    uncovered push it outwards, as :func:`finepose.fine.refine`'s ``cover_mask``.
     """
     from finepose.fine.evidence import gather_evidence, segment_object
 
@@ -422,7 +437,7 @@ def refine_articulated(
     if mask is None and not unmasked_features:
         features = "none"
     args = (ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px, rigid_rounds, t0, outside_falloff, joint_step_deg,
-            features, anchor_weight)
+            features, anchor_weight, cover_mask and mask is not None)
     start = 0
     if len(starts) > 1:
         short = (ev, renderer, n_points, screen_rounds) + args[4:]

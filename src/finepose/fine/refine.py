@@ -377,7 +377,7 @@ def refine(
         starts = [s if isinstance(s, tuple) else (s, None) for s in other_starts]
         return refine_articulated(image, camera, model, init_pose, init_joints, mask=mask, box=box, occluders=occluders, renderer=renderer,
                                   init_uncertainty=init_uncertainty, joints=articulate, other_starts=starts, finalists=finalists,
-                                  features=features)
+                                  features=features, cover_mask=cover_mask)
     t0 = time.perf_counter()
     if segment_method not in SEGMENT_METHODS:
         raise FineposeError(f"segment_method must be one of {', '.join(SEGMENT_METHODS)}, got {segment_method!r}")
