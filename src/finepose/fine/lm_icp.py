@@ -211,8 +211,8 @@ def lm_icp(
     ``occlusion_aware``, image contour points lying well inside the current silhouette are taken for
     occlusion boundaries (something in front cuts the object there) and pull nothing; the margin
     shrinks as the fit converges. Image contour points flagged occluded pull nothing, unless
-    ``evidence.cover_occluded``: then those the silhouette leaves uncovered push its outline
-    outwards (never inwards).
+    ``evidence.cover_occluded``: then they push the outline outwards where the silhouette leaves
+    them uncovered (never inwards) — as targets of the model points near them and by themselves.
 
     Args:
         anchors: optional ``(points_3d (K, 3) model frame, image_points (K, 2))`` correspondences
@@ -262,6 +262,7 @@ def lm_icp(
     img_pts, img_n = evidence.points, evidence.normals
     free_all = ~evidence.occluded
     aw_img = evidence.angle_weight_px
+    whole = ImageEvidence(img_pts, evidence.tangents, img_n, np.zeros(len(img_pts), bool), aw_img) if evidence.cover_occluded else None
     for it in range(1, max_iterations + 1):
         if sil is None or (it - 1) % rerender_every == 0:
             try:
@@ -279,7 +280,9 @@ def lm_icp(
             free &= sil.depth_inside(img_pts) <= max(3.0, 0.5 * gate)
         if free.sum() < 8:
             break
-        ev = ImageEvidence(img_pts, evidence.tangents, img_n, ~free, aw_img)
+        # Model -> image: each model point to its oriented nearest free image point; with
+        # ``cover_occluded`` to the nearest of all, a flagged one pulling only outwards.
+        ev = whole if whole is not None else ImageEvidence(img_pts, evidence.tangents, img_n, ~free, aw_img)
         idx, _ = ev.match(uv, ang, gate)
         ok = idx >= 0
         if hidden is not None:
@@ -287,6 +290,7 @@ def lm_icp(
         if ok.sum() < 8:
             break
         q, n = img_pts[idx[ok]], img_n[idx[ok]]
+        m_one_sided = ~free[idx[ok]]
         # Image -> model: each free image point to its nearest model point (line of the model
         # contour). With ``cover_occluded`` also the flagged ones the silhouette leaves uncovered:
         # the object may go on under the occluder there, but it cannot end short of what is seen,
@@ -328,6 +332,7 @@ def lm_icp(
             w_m[fm] *= (k_h / r_m[fm]) ** outside_falloff
             w_i[fi_] *= (k_h / r_i[fi_]) ** outside_falloff
         w_i[one_sided & (r_i > 0)] = 0.0
+        w_m[m_one_sided & (r_m > 0)] = 0.0
         terms.append((contour_m, w_m))
         if len(r_i):
             terms.append((contour_i, w_i))

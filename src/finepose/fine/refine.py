@@ -332,8 +332,9 @@ def refine(
             (:class:`~finepose.fine.lm_icp.ImageEvidence` ``cover_occluded``). Without it those
             stretches pull nothing, and a mask hemmed in by objects lying behind it holds the pose
             by its few free stretches only. Chosen on the separate synthetic sets (oracle masks):
-            LM-O ADD-S(0.1 d) 0.974 -> 0.974, within 5 deg & 5 px 0.931 -> 0.921; YCB 0.939 ->
-            0.949, 0.832 -> 0.869.
+            LM-O ADD-S(0.1 d) 0.974 -> 0.968, within 5 deg & 5 px 0.931 -> 0.931; YCB 0.939 ->
+            0.949, 0.832 -> 0.869 (test sets: LM-O 0.969 -> 0.977, 0.898 -> 0.921; YCB 0.939 ->
+            0.959, 0.847 -> 0.888).
         init_uncertainty: ``(rotation deg, sideways x diameter, depth x z)``, one standard
             deviation of the initial pose's error, as a prior in LM-ICP; None for no prior. A
             refinement that fits the image (edges and mask) worse than the initial pose is
