@@ -257,7 +257,7 @@ def refine(
     other_starts: Sequence[Pose | tuple[Pose, Mapping[str, float] | None]] = (),
     screen_iterations: int = 8,
     hypothesis_score: float = 0.8,
-    hypothesis_iou: float = 0.98,
+    hypothesis_iou: float = 0.99,
     depth_search_frac: float = 0.05,
     local_search_deg: Sequence[float] = (8.0, 16.0),
     local_search_keep: int = 3,
@@ -309,7 +309,10 @@ def refine(
             covers the mask with an IoU below this (a true mask fits the true pose to ~0.99; the
             fit score mixes in edge support, which rates near misses well). Chosen on a separate
             synthetic LM-O set (189 targets, oracle masks): within 5 deg & 5 px 0.889 -> 0.921
-            at 0.98 (0.931 at 0.99, ~30% slower), no change in median time at 0.97-0.98.
+            at 0.98 (0.931 at 0.99, ~30% slower), no change in median time at 0.97-0.98. Raised
+            to 0.99 at stop 25, with the mask cover: on the separate sets LM-O ADD-S 0.968 ->
+            0.968, within 5 deg & 5 px 0.931 -> 0.942, YCB 0.949 -> 0.953, 0.869 -> 0.879, median
+            0.21 -> 0.22 s (0.995: one more YCB target at 0.34 s).
         depth_search_frac: with a mask, the final pose's depth is searched within +-this
             fraction for the silhouette's best IoU with the mask (:func:`depth_search`; kept when
             the IoU gains over 0.002); 0: off. Same set: ADD-S(0.1 d) 0.958 -> 0.979 at 0.05
