@@ -122,3 +122,14 @@ def duck_ape_library(lmo_models, renderer):
     from finepose.coarse import build_library
 
     return build_library({k: lmo_models[k] for k in (1, 9)}, renderer, views="ico2")
+
+
+def objects_behind(mask: np.ndarray, free_top: float = 0.25, width_px: int = 15) -> np.ndarray:
+    """(H, W) bool: other objects' visible masks bordering ``mask`` all round (a band ``width_px``
+    wide) except along its top ``free_top`` of the height, which borders the background."""
+    import cv2
+
+    behind = (cv2.dilate(mask.astype(np.uint8), np.ones((width_px, width_px), np.uint8)) > 0) & ~mask
+    ys = np.nonzero(mask)[0]
+    behind[: int(ys.min() + free_top * np.ptp(ys))] = False
+    return behind

@@ -222,7 +222,7 @@ def test_articulated_refinement_covers_a_mask_hemmed_in_by_objects_behind_it(obj
     """As in the rigid case: other objects behind the laptop border three quarters of its outline
     (flagged as possibly hidden); from 6% too far, the uncovered flagged stretches push the
     silhouette out to the true size (``cover_mask``), and without that the depth stays off."""
-    import cv2
+    from tests.conftest import objects_behind
 
     from finepose.fine.articulated import refine_articulated, render_articulated
 
@@ -231,9 +231,7 @@ def test_articulated_refinement_covers_a_mask_hemmed_in_by_objects_behind_it(obj
     truth = viewpoint_to_pose(Viewpoint(40.0, 35.0, 5.0, 700.0), ray=camera.pixel_rays([[330.0, 230.0]])[0])
     res, _ = render_articulated(renderer, camera, m, truth, q, rgb=True)
     mask = res.mask > 0
-    behind = (cv2.dilate(mask.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0) & ~mask
-    ys = np.nonzero(mask)[0]
-    behind[: int(ys.min() + 0.25 * np.ptp(ys))] = False  # the top quarter borders the background
+    behind = objects_behind(mask)  # the top quarter borders the background
     start = Pose(truth.R, truth.t * 1.06 + np.array([4.0, -3.0, 0.0]))
     depth_err = {}
     for cover in (True, False):

@@ -309,14 +309,12 @@ def test_lm_icp_covers_a_mask_hemmed_in_by_objects_behind_it(renderer, camera, l
     the flagged stretches that the silhouette leaves uncovered push it outwards
     (``cover_occluded``) and the apparent size comes back; without that, the free quarter alone
     holds the pose and the depth stays off."""
-    import cv2
+    from tests.conftest import objects_behind
 
     model = lmo_models[obj_id]
     truth = _truth(camera)
     mask = _mask(renderer, camera, model, truth)
-    behind = (cv2.dilate(mask.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0) & ~mask
-    ys = np.nonzero(mask)[0]
-    behind[: int(ys.min() + 0.25 * np.ptp(ys))] = False  # the top quarter borders the background
+    behind = objects_behind(mask)  # the top quarter borders the background
     ev = gather_evidence(mask, None, 120, occluders=behind)
     assert 0.6 < ev.dense.occluded.mean() < 0.85
     start = _turned(Pose(truth.R, truth.t * 1.06 + np.array([4.0, -3.0, 0.0])), 6.0, shift=(0.0, 0.0, 0.0))

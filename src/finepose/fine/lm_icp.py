@@ -275,9 +275,10 @@ def lm_icp(
         d = np.roll(uv, -2, axis=0) - np.roll(uv, 2, axis=0)
         ang = np.arctan2(d[:, 1], d[:, 0])
         # Image points that count this round: not flagged, and not deep inside the silhouette.
+        depth_in = sil.depth_inside(img_pts)
         free = free_all.copy()
         if occlusion_aware:
-            free &= sil.depth_inside(img_pts) <= max(3.0, 0.5 * gate)
+            free &= depth_in <= max(3.0, 0.5 * gate)
         if free.sum() < 8:
             break
         # Model -> image: each model point to its oriented nearest free image point; with
@@ -296,7 +297,7 @@ def lm_icp(
         # the object may go on under the occluder there, but it cannot end short of what is seen,
         # so they may push the outline outwards only.
         mtree = cKDTree(np.column_stack([uv, aw_img * np.cos(ang), aw_img * np.sin(ang)]))
-        pull = free | (~free_all & (sil.depth_inside(img_pts) < 0.5)) if evidence.cover_occluded else free
+        pull = free | (~free_all & (depth_in < 0.5)) if evidence.cover_occluded else free
         fi = np.nonzero(pull)[0]
         dq, jq = mtree.query(np.column_stack([img_pts[fi], aw_img * np.cos(evidence.tangents[fi]),
                                               aw_img * np.sin(evidence.tangents[fi])]), distance_upper_bound=gate)
