@@ -10,7 +10,13 @@ values, projected, and the 95th percentile of the nearest-neighbour distances (p
 point sets both ways (an image-space ADD-S that an end or a link moved by a few pixels does not
 average away). Misses below ``--same-px`` (default 1.5 px: what a 3 px shift along a 340 mm ruler
 at 800 mm gives; the ruler turned over gives 1.1 px) are counted as
-explaining the image as well as the truth does.
+explaining the image as well as the truth does. With ``--oracle-mask`` runs, the other misses are
+also checked against the evidence the estimator had: the silhouette IoU with the object's visible
+mask (the other objects' masks may hide it) at the estimate and at the truth; where the estimate's
+is at least the truth's less 0.005, the mask itself prefers (or ties with) the wrong pose — a
+thing not annotated hides part of the object (the synthetic distractors), or the object is so
+small that a pixel of outline is a few percent of its depth — and no score on it could pick the
+truth.
 
 Usage: .venv/bin/python benchmarks/ambiguity.py EVAL_OUT_DIR [--same-px 1.5] [--samples 4000]
 Prints a markdown table per object and writes ``ambiguity.json`` into EVAL_OUT_DIR.
@@ -28,7 +34,11 @@ from scipy.spatial import cKDTree
 
 from finepose.data.bop import BopDataset
 from finepose.evaluate.metrics import project_points
+from finepose.fine.articulated import silhouette_iou_articulated
+from finepose.fine.refine import silhouette_iou
+from finepose.geometry.pose import Pose
 from finepose.models.articulated import ArticulatedModel
+from finepose.render.renderer import default_renderer
 
 
 def surface_samples(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -63,6 +73,22 @@ def projected_surface_distance(model, K: np.ndarray, est: tuple, gt: tuple, n: i
     return float(np.percentile(np.concatenate([d1, d2]), 95))
 
 
+def mask_ious(renderer, image, gt_id: int, model, est: tuple, gt: tuple) -> tuple[float, float]:
+    """Silhouette IoU with target ``gt_id``'s visible mask at ``est`` and at ``gt`` (R, t, joints),
+    the other targets' visible masks counted as hiding it (as ``--oracle-mask`` gives them)."""
+    vis = {g.gt_id: image.read_mask(g.gt_id, visible=True) for g in image.gt}
+    mask = vis[gt_id]
+    hidden = np.logical_or.reduce([v for k, v in vis.items() if k != gt_id] + [np.zeros_like(mask)])
+    out = []
+    for R, t, q in (est, gt):
+        pose = Pose(np.asarray(R), np.asarray(t))
+        if isinstance(model, ArticulatedModel):
+            out.append(silhouette_iou_articulated(renderer, image.camera, model, pose, model.check_q(q, "joints"), mask, hidden))
+        else:
+            out.append(silhouette_iou(renderer, image.camera, model, pose, mask, hidden))
+    return out[0], out[1]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path)
@@ -75,11 +101,21 @@ def main() -> None:
     with (a.run / "per_target.csv").open() as f:
         rows = list(csv.DictReader(f))
     num = (lambda r, k: float(r[k]) if r[k] not in ("", None) else np.inf)
+    oracle = bool(summary.get("oracle_mask"))
+    renderer = default_renderer() if oracle else None
     cams: dict = {}
     per: dict[str, dict[str, int]] = {}
+    adds_miss = adds_prefers = 0
     for r in rows:
         m = models[int(r["obj_id"])]
-        c = per.setdefault(r["obj_id"], {"targets": 0, "success": 0, "same_image": 0})
+        if oracle and r.get("adds_mm") and r["est_R"] and float(r["adds_mm"]) > 0.1 * float(r["diameter_mm"]):
+            adds_miss += 1
+            split = (lambda s: [float(x) for x in s.split()])
+            est = (np.reshape(split(r["est_R"]), (3, 3)), split(r["est_t"]), {})
+            gt = (np.reshape(split(r["gt_R"]), (3, 3)), split(r["gt_t"]), {})
+            iou_est, iou_gt = mask_ious(renderer, ds.image(int(r["scene_id"]), int(r["im_id"])), int(r["gt_id"]), m, est, gt)
+            adds_prefers += iou_est >= iou_gt - 0.005
+        c = per.setdefault(r["obj_id"], {"targets": 0, "success": 0, "same_image": 0, "mask_prefers": 0})
         c["targets"] += 1
         joints_ok = num(r, "joint_err_max") < 3 if r.get("joint_err_max") not in (None, "") else True
         if num(r, "rot_err_sym_deg") < 5 and joints_ok and num(r, "mspd_px") < 5:
@@ -96,17 +132,29 @@ def main() -> None:
         gt = (np.reshape(split(r["gt_R"]), (3, 3)), split(r["gt_t"]), joints("gt_joints"))
         if projected_surface_distance(m, cams[key], est, gt, a.samples) < a.same_px:
             c["same_image"] += 1
-    print(f"| object | targets | success | misses | misses on the same pixels (< {a.same_px:g} px) | success or same pixels |")
-    print("| --- | --- | --- | --- | --- | --- |")
-    tot = {"targets": 0, "success": 0, "same_image": 0}
+        elif oracle:
+            iou_est, iou_gt = mask_ious(renderer, ds.image(*key), int(r["gt_id"]), m, est, gt)
+            c["mask_prefers"] += iou_est >= iou_gt - 0.005
+    cols = "| object | targets | success | misses | misses on the same pixels (< {:g} px) | success or same pixels |".format(a.same_px)
+    if oracle:
+        cols += " other misses the mask prefers | success, same pixels or mask prefers |"
+    print(cols)
+    print("| --- " * (cols.count("|") - 1) + "|")
+    tot = {"targets": 0, "success": 0, "same_image": 0, "mask_prefers": 0}
     for c in per.values():
         for k in tot:
             tot[k] += c[k]
     for name, c in [*((f"{o} {models[int(o)].name}", c) for o, c in sorted(per.items(), key=lambda kv: int(kv[0]))), ("all", tot)]:
         miss = c["targets"] - c["success"]
-        print(f"| {name} | {c['targets']} | {c['success'] / max(c['targets'], 1):.3f} | {miss} | {c['same_image']} | "
-              f"{(c['success'] + c['same_image']) / max(c['targets'], 1):.3f} |")
-    (a.run / "ambiguity.json").write_text(json.dumps({"same_px": a.same_px, "per_object": per, "all": tot}, indent=1))
+        line = (f"| {name} | {c['targets']} | {c['success'] / max(c['targets'], 1):.3f} | {miss} | {c['same_image']} | "
+                f"{(c['success'] + c['same_image']) / max(c['targets'], 1):.3f} |")
+        if oracle:
+            line += f" {c['mask_prefers']} | {(c['success'] + c['same_image'] + c['mask_prefers']) / max(c['targets'], 1):.3f} |"
+        print(line)
+    if oracle and adds_miss:
+        print(f"\nADD-S(0.1 d) misses: {adds_miss}, of which the mask prefers (or ties with) the estimate: {adds_prefers}")
+    (a.run / "ambiguity.json").write_text(json.dumps({"same_px": a.same_px, "per_object": per, "all": tot,
+                                                      "adds_misses": adds_miss, "adds_misses_mask_prefers": adds_prefers}, indent=1))
 
 
 if __name__ == "__main__":

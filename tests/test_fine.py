@@ -455,6 +455,31 @@ def test_depth_search_recovers_the_apparent_size(renderer, camera, lmo_models):
     assert untold < 0.7
 
 
+def test_depth_profile_refits_at_each_depth(renderer, camera, lmo_models):
+    """The duck small in the image (1.5 m), its pose 4% too far and turned by 3 deg: the depth
+    profile refits the pose at depths around it and keeps the one whose silhouette overlaps the
+    mask best, which is within 1% of the true depth; at the truth it keeps the pose, and a mask
+    that no refit covers well (an IoU below ``min_iou``) leaves it alone."""
+    from finepose.fine.evidence import gather_evidence
+    from finepose.fine.lm_icp import ImageEvidence
+    from finepose.fine.refine import depth_profile
+
+    duck = lmo_models[9].proxy()
+    truth = _truth(camera, Viewpoint(60, 20, 5, 1500))
+    mask = _mask(renderer, camera, duck, truth)
+    ys, xs = np.nonzero(mask)
+    box = (xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1)
+    dense = ImageEvidence.from_contour(gather_evidence(mask, box, 120).dense)
+    start = _turned(Pose(truth.R, truth.t * 1.04), 3.0, shift=(0.0, 0.0, 0.0))
+    pose, before, after = depth_profile(renderer, camera, duck, start, dense, mask)
+    assert after > before + 0.02
+    assert abs(pose.t[2] / truth.t[2] - 1) < 0.01
+    same, b, a = depth_profile(renderer, camera, duck, truth, dense, mask)
+    assert same is truth and a == b
+    kept, b, a = depth_profile(renderer, camera, duck, start, dense, mask, min_iou=0.9999)
+    assert kept is start and a == b
+
+
 def test_refine_restarts_when_the_silhouette_misses_the_mask(renderer, camera, lmo_models):
     """With a mask, the restart hypotheses run when the first fit's silhouette IoU with the mask
     is below ``hypothesis_iou`` (the fit-score gate held shut here), and only then."""

@@ -83,6 +83,33 @@ def depth_search(renderer: Renderer, camera: Camera, model: ObjectModel, pose: P
     return Pose(pose.R, pose.t * f_best), base, iou_best
 
 
+def depth_profile(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, evidence: ImageEvidence,
+                  mask: np.ndarray, hidden: np.ndarray | None = None, fracs: Sequence[float] = (0.02, 0.04, 0.06),
+                  iterations: int = 15, min_iou: float = 0.95, min_gain: float = 0.002) -> tuple[Pose, float, float]:
+    """The pose refitted with its depth held at each of ``pose``'s depth scaled by ``exp(+-f)``
+    for ``f`` in ``fracs`` (LM-ICP against ``evidence`` for ``iterations`` rounds, a tight prior on
+    the depth, loose on the rest), and the one whose silhouette best overlaps ``mask`` (IoU; pixels
+    in ``hidden`` do not count). Unlike :func:`depth_search`, which scales the translation alone,
+    the rotation and the sideways position follow each depth: on a small object a fit can trade a
+    few percent of depth for a slight turn at nearly the same outline. ``pose`` is returned unless
+    the best IoU reaches ``min_iou`` and gains more than ``min_gain`` (below ``min_iou`` something
+    unseen may hide the object, and a larger silhouette is no evidence). Returns (pose, IoU at
+    ``pose``, IoU at the result)."""
+    base = silhouette_iou(renderer, camera, model, pose, mask, hidden)
+    best, best_iou = pose, base
+    for f in fracs:
+        for sign in (-1.0, 1.0):
+            start = Pose(pose.R, pose.t * np.exp(sign * f))
+            fit = lm_icp(renderer, camera, model, start, evidence, max_iterations=iterations, hidden=hidden,
+                         prior_sigma=(0.5, 0.5 * model.diameter_mm, 5e-4 * float(start.t[2])))
+            v = silhouette_iou(renderer, camera, model, fit.pose, mask, hidden)
+            if v > best_iou:
+                best, best_iou = fit.pose, v
+    if best_iou < min_iou or best_iou <= base + min_gain:
+        return pose, base, base
+    return best, base, best_iou
+
+
 def _fit(renderer, camera, model, pose, ev: Evidence, edges, n_points: int = 120):
     """(combined score, silhouette IoU with the evidence's mask, edge support, model contour or None)
     from one render: the combination ranks hypotheses and is the confidence reported; edge support
@@ -259,6 +286,7 @@ def refine(
     hypothesis_score: float = 0.8,
     hypothesis_iou: float = 0.99,
     depth_search_frac: float = 0.05,
+    depth_profile_px: tuple[int, int] | None = None,
     local_search_deg: Sequence[float] = (8.0, 16.0),
     local_search_keep: int = 3,
     local_search_margin: float = 0.0,
@@ -317,6 +345,20 @@ def refine(
             fraction for the silhouette's best IoU with the mask (:func:`depth_search`; kept when
             the IoU gains over 0.002); 0: off. Same set: ADD-S(0.1 d) 0.958 -> 0.979 at 0.05
             (0.974 at 0.08), ~30 ms.
+        depth_profile_px: with a mask of at least the first and fewer than the second number of
+            pixels, the final pose is refitted with its depth held at 2, 4 and 6% nearer and
+            farther, and the refit whose silhouette best overlaps the mask is kept if its IoU is
+            0.95 or more and gains over 0.002 (:func:`depth_profile`); None (the default): off. On a small
+            object a fit can trade a few percent of depth for a slight turn at nearly the same
+            outline, which scaling the translation alone (``depth_search_frac``) cannot undo.
+            Chosen on the separate synthetic sets (oracle masks; against YCB ADD-S(0.1 d) 0.953,
+            within 5 deg & 5 px 0.879; LM-O 0.968 / 0.942): below 2500 px YCB 0.967 / 0.893, LM-O
+            unchanged (two targets gained, two lost: masks of ~30 px, where a pixel is 3% of the
+            IoU, hence the floor of 400); below 1500 px YCB 0.958 / 0.883. About 0.15 s where it
+            runs (six short LM-ICP runs). On the YCB test set (412 targets), ``(400, 2500)``:
+            ADD-S 0.966 -> 0.971, within 5 deg & 5 px 0.910 -> 0.915, but the median time 0.26 ->
+            0.31 s (p90 0.52 -> 0.57 s) in the same session, over the 0.3 s aimed at: so it is
+            an option, off by default.
         local_search_deg, local_search_keep, local_search_margin: with a mask, when the best fit
             so far (restarts included) still covers the mask with an IoU below ``hypothesis_iou``,
             its pose turned by each of these angles about 12 axes is scored by silhouette IoU and
@@ -368,7 +410,7 @@ def refine(
         ``start`` (which start won: the given ones, the restarts, the local search's, counted in
         that order), ``restarts_tried`` (when the restart hypotheses ran), ``local_search_tried``
         (when the local search ran),
-        ``depth_search`` (scale and IoU before / after, when it moved the pose), ``init_score``
+        ``depth_profile`` and ``depth_search`` (scale and IoU before / after, when they moved the pose), ``init_score``
         and the feature ``matches`` kept per source.
     """
     from finepose.models.articulated import ArticulatedModel
@@ -528,6 +570,12 @@ def refine(
             best_pose, best_fit, best_score, best_contour = fit.pose, fit, score, scored[3]
         info["round_scores"] = info.get("round_scores", []) + [score]
 
+    if mask is not None and depth_profile_px and best_fit is not None and depth_profile_px[0] <= ev.mask.sum() < depth_profile_px[1]:
+        pose, iou_before, iou_after = depth_profile(renderer, camera, model, best_pose, dense, ev.mask, ev.hidden)
+        if pose is not best_pose:
+            scored = _fit(renderer, camera, model, pose, ev, edges, n_points)
+            info["depth_profile"] = {"scale": float(pose.t[2] / best_pose.t[2]), "iou_before": iou_before, "iou_after": iou_after}
+            best_pose, best_score, best_contour = pose, scored[0], scored[3]
     if mask is not None and depth_search_frac > 0 and best_fit is not None:
         pose, iou_before, iou_after = depth_search(renderer, camera, model, best_pose, ev.mask, ev.hidden, depth_search_frac,
                                                    min_gain=0.002)
