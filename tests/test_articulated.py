@@ -240,6 +240,31 @@ def test_articulated_refinement_covers_a_mask_hemmed_in_by_objects_behind_it(obj
     assert depth_err[True] < 0.005 and depth_err[False] > 0.02
 
 
+def test_articulated_restart_with_the_joints_held(objects, renderer, camera):
+    """A nearly closed laptop (hinge 5 deg), the start turned 15 deg away and 4% too far with the
+    hinge at 0: aligning everything at once opens the lid by ~40 deg to meet the turned outline and
+    stays there (IoU ~0.9); the restart that holds the joints for the first rounds turns the global
+    pose first and ends within a few degrees of the truth."""
+    from scipy.spatial.transform import Rotation
+
+    from finepose.fine.articulated import refine_articulated, render_articulated, silhouette_iou_articulated
+
+    m = objects["laptop"]
+    q = {"hinge": 0.0909584487874935}
+    truth = viewpoint_to_pose(Viewpoint(118.70341793967317, 51.53714813713617, 0.0, 800.0), ray=camera.pixel_rays([[320.0, 240.0]])[0])
+    res, _ = render_articulated(renderer, camera, m, truth, q, rgb=True)
+    mask = res.mask > 0
+    axis = np.array([0.89697745, 0.05949747, -0.43805422])
+    start = Pose(Rotation.from_rotvec(np.radians(15.0) * axis / np.linalg.norm(axis)).as_matrix() @ truth.R, truth.t * 1.04)
+    err = {}
+    for held in (0, 3):
+        est = refine_articulated(res.rgb, camera, m, start, {"hinge": 0.0}, mask=mask, rigid_restart_rounds=held, features="none")
+        iou = silhouette_iou_articulated(renderer, camera, m, est.pose, est.extra["joints"], mask)
+        err[held] = (M.rotation_error_deg(est.pose.R, truth.R), abs(np.degrees(est.extra["joints"]["hinge"] - q["hinge"])), iou)
+    assert err[0][1] > 20 and err[0][2] < 0.95
+    assert err[3][0] < 8 and err[3][1] < 8 and err[3][2] > 0.99
+
+
 def test_link_anchors_keep_a_folded_ruler_from_a_wrong_fold(objects, renderer, camera):
     from finepose.evaluate.bench import perturb_pose
     from finepose.fine.articulated import refine_articulated, render_articulated

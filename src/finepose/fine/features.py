@@ -165,10 +165,12 @@ def bhog_matches(model_pts, image_pts, model_ok=None, image_ok=None, k_neighbour
     X = Fi[ii]
     mu = X.mean(axis=0)
     Xc = X - mu
-    # Whitened LDA with a low-rank covariance: solve in the span of the data (N << D).
-    cov = Xc.T @ Xc / len(Xc)
-    cov += ridge * np.trace(cov) / cov.shape[0] * np.eye(cov.shape[0])
-    W = np.linalg.solve(cov, Xc.T).T  # (n_img, D): w_p = Sigma^-1 (x_p - mu)
+    # Whitened LDA, w_p = Sigma^-1 (x_p - mu), with Sigma = Xc^T Xc / N + r I (D x D, ridge r).
+    # The covariance has rank N << D, so solve in the span of the data instead:
+    # Sigma^-1 Xc^T = Xc^T (Xc Xc^T / N + r I_N)^-1 (push-through identity), an N x N system.
+    n, d = Xc.shape
+    r = ridge * float(np.einsum("ij,ij->", Xc, Xc)) / n / d
+    W = np.linalg.solve(Xc @ Xc.T / n + r * np.eye(n), Xc)  # (n_img, D)
     b = -0.5 * np.einsum("ij,ij->i", W, X + mu)
     S = (Fm[mi] @ W.T) + b[None, :]  # (n_model, n_img)
     best = np.argmax(S, axis=1)

@@ -295,6 +295,7 @@ def refine(
     appearance: bool = False,
     init_joints: Mapping[str, float] | None = None,
     articulate: bool = True,
+    articulated_options: Mapping[str, Any] | None = None,
 ) -> Estimate:
     """Recover the exact pose of ``model`` in ``image`` from ``init_pose`` by aligning its silhouette
     contour with the object's contour (shape features, PROSAC, LM-ICP).
@@ -317,6 +318,9 @@ def refine(
             score ranks them well against a true mask, not against a segmentation seeded at
             ``init_pose``: measured with oracle masks on synthetic LM-O scenes, ADD-S 0.949 ->
             0.970; without masks on real LM-O, AR_MSPD 0.867 -> 0.855).
+        articulated_options: for an articulated model, more keyword arguments of
+            :func:`~finepose.fine.articulated.refine_articulated` (e.g. ``{"rigid_rounds": 3}``;
+            ``finepose eval --option 'articulated_options={...}'``).
         other_starts: more starting poses as plausible as ``init_pose`` (e.g. from exemplars):
             all are aligned for ``screen_iterations`` LM-ICP iterations and the best is finished
             (its index, ``init_pose`` being 0, is ``extra["start"]``). For an articulated model
@@ -358,7 +362,9 @@ def refine(
             runs (six short LM-ICP runs). On the YCB test set (412 targets), ``(400, 2500)``:
             ADD-S 0.966 -> 0.971, within 5 deg & 5 px 0.910 -> 0.915, but the median time 0.26 ->
             0.31 s (p90 0.52 -> 0.57 s) in the same session, over the 0.3 s aimed at: so it is
-            an option, off by default.
+            an option, off by default. (After the faster buffer-of-HOG solve, separate sets: YCB
+            0.949 / 0.874 -> 0.949 / 0.879, LM-O 0.963 / 0.947 -> 0.963 / 0.952: within the
+            1-3 targets that rounding-level changes flip.)
         local_search_deg, local_search_keep, local_search_margin: with a mask, when the best fit
             so far (restarts included) still covers the mask with an IoU below ``hypothesis_iou``,
             its pose turned by each of these angles about 12 axes is scored by silhouette IoU and
@@ -423,7 +429,7 @@ def refine(
         starts = [s if isinstance(s, tuple) else (s, None) for s in other_starts]
         return refine_articulated(image, camera, model, init_pose, init_joints, mask=mask, box=box, occluders=occluders, renderer=renderer,
                                   init_uncertainty=init_uncertainty, joints=articulate, other_starts=starts, finalists=finalists,
-                                  features=features, cover_mask=cover_mask)
+                                  features=features, cover_mask=cover_mask, **dict(articulated_options or {}))
     t0 = time.perf_counter()
     if segment_method not in SEGMENT_METHODS:
         raise FineposeError(f"segment_method must be one of {', '.join(SEGMENT_METHODS)}, got {segment_method!r}")

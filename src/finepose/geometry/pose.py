@@ -81,9 +81,12 @@ def check_rotation(R: Any, name: str = "pose", tol: float = _ROT_TOL) -> np.ndar
     ortho = float(np.abs(M.T @ M - np.eye(3)).max())
     if ortho > tol:
         raise FineposeError(f"{name}: R is not a rotation (R^T R differs from I by {ortho:.3g})")
-    if np.linalg.det(M) < 0:
-        raise FineposeError(f"{name}: R is a reflection (det = {np.linalg.det(M):.3f}), not a rotation")
-    return nearest_rotation(M)
+    det = float(np.linalg.det(M))
+    if det < 0:
+        raise FineposeError(f"{name}: R is a reflection (det = {det:.3f}), not a rotation")
+    # Already a rotation to rounding (the common case, e.g. every LM step): the SVD snap would
+    # change nothing but cost as much as the rest of a pose update.
+    return M if ortho < 1e-12 else nearest_rotation(M)
 
 
 @dataclass(frozen=True, eq=False)
