@@ -330,6 +330,34 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
                     iterations=len(trace), error_trace=trace, extra={"joints": q_final})
 
 
+def _tilt_polish(image, camera, model, best: Estimate, deg: float, short_args: tuple) -> Estimate:
+    """``best`` turned by +-``deg`` about the camera's x and y axes (through the posed object's
+    centre), each realigned briefly; among those whose silhouette IoU stays within 0.003 of
+    ``best``'s, the one whose rendering's shading agrees best with the image, if better than
+    ``best``'s (a flat part tilted a few degrees keeps its outline but moves its colour pattern)."""
+    from scipy.spatial.transform import Rotation
+
+    from finepose.fine.refine import _shading
+
+    renderer = short_args[1]
+    q = best.extra["joints"]
+
+    def shade(pose, qq):
+        return _shading(render_articulated(renderer, camera, model, pose, qq, rgb=True)[0], (0, 0), image)
+
+    centre = best.pose.R @ model.vertices(q).mean(axis=0) + best.pose.t
+    chosen, chosen_shade = best, shade(best.pose, q)
+    for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)):
+        for sign in (1.0, -1.0):
+            dR = Rotation.from_rotvec(sign * np.radians(deg) * np.array(axis)).as_matrix()
+            est = _align(image, camera, model, Pose(dR @ best.pose.R, dR @ (best.pose.t - centre) + centre), q, *short_args)
+            if est.ok and est.score >= best.score - 0.003:
+                v = shade(est.pose, est.extra["joints"])
+                if v > chosen_shade:
+                    chosen, chosen_shade = est, v
+    return chosen
+
+
 def refine_articulated(
     image: np.ndarray,
     camera: Camera,
@@ -347,6 +375,7 @@ def refine_articulated(
     huber_px: float = 2.0,
     rigid_rounds: int = 0,
     rigid_restart_rounds: int = 3,
+    tilt_polish_deg: float = 0.0,
     restart_below: float = 0.95,
     restart_deg: float = 30.0,
     segment_rounds: int = 2,
@@ -380,7 +409,15 @@ def refine_articulated(
     joints for the first 3 rounds of every alignment instead (``rigid_rounds=3``) gave 0.736 on the
     separate set but 0.684 on the test set. Only with a given ``mask``: against a segmentation's
     outline it cost (the test scenes without masks: success 0.324 -> 0.320, 0.82 -> 0.98 s per
-    object). Each round is a bounded least-squares problem solved with its analytic
+    object). ``tilt_polish_deg`` (with a mask; 0, the default: off): the result turned by
+    +-that many degrees about the camera's x and y axes, each realigned for ``screen_rounds``
+    rounds, and the one whose rendering's shading agrees best with the image kept at an IoU within
+    0.003 (:func:`_tilt_polish`: flat parts tilted a few degrees keep their outline but not their
+    colour pattern). At 4 deg on the synthetic scenes with oracle masks: separate set 0.720 ->
+    0.776, test scenes 0.713 -> 0.770 (ruler 0.587 -> 0.696, scissors 0.657 -> 0.716, laptop
+    unchanged), but 0.48 -> 1.54 s per object median, over the 0.6 s aimed at, hence off by default
+    (realigning on the contour alone: 0.752 at 0.91 s on the separate set; realigning only the
+    best-shaded turn: 0.728 at 0.77 s). Each round is a bounded least-squares problem solved with its analytic
     Jacobian (pose on the left, joints through the kinematic chain).
     Returns an :class:`Estimate` whose ``extra["joints"]`` holds the joint values (rad / mm) and
     ``score`` the silhouette IoU with the object's mask. ``outside_falloff``: residuals that put the
@@ -484,6 +521,8 @@ def refine_articulated(
             est = _align(image, camera, model, pose0, q_start, *held)
             if est.ok and est.score > best.score:
                 best = est
+    if mask is not None and tilt_polish_deg > 0 and best.ok:
+        best = _tilt_polish(image, camera, model, best, tilt_polish_deg, (ev, renderer, n_points, screen_rounds) + args[4:])
     if mask is None and best.ok and segment_rounds > 1:
         # Cut the object out again with the refined silhouette as the seed, and align once more.
         try:
