@@ -288,6 +288,17 @@ def test_tilt_polish_turns_a_flat_ruler_by_its_shading(objects, renderer, camera
     assert out[4.0][1] >= out[0.0][1] - 0.003
 
 
+def test_refine_passes_articulated_options_and_names_unknown_ones(objects, renderer, camera):
+    from finepose.fine.refine import refine
+
+    m = objects["ruler"]
+    image = np.zeros((camera.height, camera.width, 3), np.uint8)
+    with pytest.raises(FineposeError, match="articulated_options: rigid_round not an option"):
+        refine(image, camera, m, Pose(np.eye(3), [0.0, 0.0, 500.0]), articulated_options={"rigid_round": 3}, renderer=renderer)
+    with pytest.raises(FineposeError, match="articulated_options: features not an option"):
+        refine(image, camera, m, Pose(np.eye(3), [0.0, 0.0, 500.0]), articulated_options={"features": "none"}, renderer=renderer)
+
+
 def test_link_anchors_keep_a_folded_ruler_from_a_wrong_fold(objects, renderer, camera):
     from finepose.evaluate.bench import perturb_pose
     from finepose.fine.articulated import refine_articulated, render_articulated

@@ -337,13 +337,13 @@ def _tilt_polish(image, camera, model, best: Estimate, deg: float, short_args: t
     ``best``'s (a flat part tilted a few degrees keeps its outline but moves its colour pattern)."""
     from scipy.spatial.transform import Rotation
 
-    from finepose.fine.refine import _shading
+    from finepose.fine.refine import render_shading_agreement
 
     renderer = short_args[1]
     q = best.extra["joints"]
 
     def shade(pose, qq):
-        return _shading(render_articulated(renderer, camera, model, pose, qq, rgb=True)[0], (0, 0), image)
+        return render_shading_agreement(render_articulated(renderer, camera, model, pose, qq, rgb=True)[0], (0, 0), image)
 
     centre = best.pose.R @ model.vertices(q).mean(axis=0) + best.pose.t
     chosen, chosen_shade = best, shade(best.pose, q)

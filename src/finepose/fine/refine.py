@@ -136,7 +136,7 @@ def shading_agreement(renderer: Renderer, camera: Camera, model: ObjectModel, po
     colour inside an outline, which a silhouette that merely fits some region of the image lacks.
     (Measured on synthetic scenes and natural photographs: right poses 0.4-0.95, false ones mostly
     below 0.2.)"""
-    return _shading(*_colour_render(renderer, camera, model, pose), image)
+    return render_shading_agreement(*_colour_render(renderer, camera, model, pose), image)
 
 
 def gradient_agreement(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, edges: EdgeMap) -> float:
@@ -152,14 +152,16 @@ def appearance_agreement(renderer: Renderer, camera: Camera, model: ObjectModel,
                          edges: EdgeMap) -> tuple[float, float]:
     """(:func:`shading_agreement`, :func:`gradient_agreement`) from one render."""
     res, offset = _colour_render(renderer, camera, model, pose)
-    return _shading(res, offset, image), _gradients(res, offset, edges)
+    return render_shading_agreement(res, offset, image), _gradients(res, offset, edges)
 
 
 def _colour_render(renderer, camera, model, pose):
     return renderer.render_window(camera, model, pose, margin_px=4, rgb=True)
 
 
-def _shading(res, offset: tuple[int, int], image: np.ndarray) -> float:
+def render_shading_agreement(res, offset: tuple[int, int], image: np.ndarray) -> float:
+    """:func:`shading_agreement` of a colour render already made (``res`` with ``rgb``, its top-left
+    pixel at ``offset`` in ``image``): the lightness correlation inside its silhouette."""
     import cv2
 
     x0, y0 = offset
@@ -427,9 +429,19 @@ def refine(
         from finepose.fine.articulated import refine_articulated
 
         starts = [s if isinstance(s, tuple) else (s, None) for s in other_starts]
+        extra = dict(articulated_options or {})
+        import inspect
+
+        known = set(inspect.signature(refine_articulated).parameters)
+        passed = {"image", "camera", "model", "init_pose", "init_joints", "mask", "box", "occluders", "renderer",
+                  "init_uncertainty", "joints", "other_starts", "finalists", "features", "cover_mask"}
+        bad = sorted(set(extra) - (known - passed))
+        if bad:
+            raise FineposeError(f"articulated_options: {', '.join(bad)} not an option of refine_articulated here "
+                                f"(options: {', '.join(sorted(known - passed))})")
         return refine_articulated(image, camera, model, init_pose, init_joints, mask=mask, box=box, occluders=occluders, renderer=renderer,
                                   init_uncertainty=init_uncertainty, joints=articulate, other_starts=starts, finalists=finalists,
-                                  features=features, cover_mask=cover_mask, **dict(articulated_options or {}))
+                                  features=features, cover_mask=cover_mask, **extra)
     t0 = time.perf_counter()
     if segment_method not in SEGMENT_METHODS:
         raise FineposeError(f"segment_method must be one of {', '.join(SEGMENT_METHODS)}, got {segment_method!r}")
