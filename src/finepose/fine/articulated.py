@@ -485,9 +485,9 @@ def refine_articulated(
         features = "none"
     args = (ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px, rigid_rounds, t0, outside_falloff, joint_step_deg,
             features, anchor_weight, cover_mask and mask is not None)
+    short = (ev, renderer, n_points, screen_rounds) + args[4:]  # the same alignment, fewer rounds
     start = 0
     if len(starts) > 1:
-        short = (ev, renderer, n_points, screen_rounds) + args[4:]
         screened = [_align(image, camera, model, p, q, *short) for p, q in starts]
         order = sorted(range(len(starts)), key=lambda i: -(screened[i].score if screened[i].ok else -1.0))
         best = None
@@ -522,7 +522,7 @@ def refine_articulated(
             if est.ok and est.score > best.score:
                 best = est
     if mask is not None and tilt_polish_deg > 0 and best.ok:
-        best = _tilt_polish(image, camera, model, best, tilt_polish_deg, (ev, renderer, n_points, screen_rounds) + args[4:])
+        best = _tilt_polish(image, camera, model, best, tilt_polish_deg, short)
     if mask is None and best.ok and segment_rounds > 1:
         # Cut the object out again with the refined silhouette as the seed, and align once more.
         try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import time
 from typing import Any, Mapping, Sequence
 
@@ -429,19 +430,15 @@ def refine(
         from finepose.fine.articulated import refine_articulated
 
         starts = [s if isinstance(s, tuple) else (s, None) for s in other_starts]
+        given = dict(mask=mask, box=box, occluders=occluders, renderer=renderer, init_uncertainty=init_uncertainty,
+                     joints=articulate, other_starts=starts, finalists=finalists, features=features, cover_mask=cover_mask)
+        options = set(inspect.signature(refine_articulated).parameters) - set(given) - {"image", "camera", "model", "init_pose", "init_joints"}
         extra = dict(articulated_options or {})
-        import inspect
-
-        known = set(inspect.signature(refine_articulated).parameters)
-        passed = {"image", "camera", "model", "init_pose", "init_joints", "mask", "box", "occluders", "renderer",
-                  "init_uncertainty", "joints", "other_starts", "finalists", "features", "cover_mask"}
-        bad = sorted(set(extra) - (known - passed))
+        bad = sorted(set(extra) - options)
         if bad:
             raise FineposeError(f"articulated_options: {', '.join(bad)} not an option of refine_articulated here "
-                                f"(options: {', '.join(sorted(known - passed))})")
-        return refine_articulated(image, camera, model, init_pose, init_joints, mask=mask, box=box, occluders=occluders, renderer=renderer,
-                                  init_uncertainty=init_uncertainty, joints=articulate, other_starts=starts, finalists=finalists,
-                                  features=features, cover_mask=cover_mask, **extra)
+                                f"(options: {', '.join(sorted(options))})")
+        return refine_articulated(image, camera, model, init_pose, init_joints, **given, **extra)
     t0 = time.perf_counter()
     if segment_method not in SEGMENT_METHODS:
         raise FineposeError(f"segment_method must be one of {', '.join(SEGMENT_METHODS)}, got {segment_method!r}")
