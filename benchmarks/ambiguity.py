@@ -73,12 +73,12 @@ def projected_surface_distance(model, K: np.ndarray, est: tuple, gt: tuple, n: i
     return float(np.percentile(np.concatenate([d1, d2]), 95))
 
 
-def mask_ious(renderer, image, gt_id: int, model, est: tuple, gt: tuple) -> tuple[float, float]:
-    """Silhouette IoU with target ``gt_id``'s visible mask at ``est`` and at ``gt`` (R, t, joints),
-    the other targets' visible masks counted as hiding it (as ``--oracle-mask`` gives them)."""
-    vis = {g.gt_id: image.read_mask(g.gt_id, visible=True) for g in image.gt}
-    mask = vis[gt_id]
-    hidden = np.logical_or.reduce([v for k, v in vis.items() if k != gt_id] + [np.zeros_like(mask)])
+def mask_ious(renderer, image, visible: dict, gt_id: int, model, est: tuple, gt: tuple) -> tuple[float, float]:
+    """Silhouette IoU with target ``gt_id``'s visible mask at ``est`` and at ``gt`` (R, t, joints);
+    ``visible`` holds the image's visible masks by gt id, the other targets' counted as hiding it
+    (as ``--oracle-mask`` gives them)."""
+    mask = visible[gt_id]
+    hidden = np.logical_or.reduce([v for k, v in visible.items() if k != gt_id] + [np.zeros_like(mask)])
     out = []
     for R, t, q in (est, gt):
         pose = Pose(np.asarray(R), np.asarray(t))
@@ -103,38 +103,49 @@ def main() -> None:
     num = (lambda r, k: float(r[k]) if r[k] not in ("", None) else np.inf)
     oracle = bool(summary.get("oracle_mask"))
     renderer = default_renderer() if oracle else None
-    cams: dict = {}
+    images: dict = {}  # (scene, image) -> the dataset image
+    visibles: dict = {}  # (scene, image) -> its visible masks by gt id (read when first needed)
+
+    def image_at(key):
+        if key not in images:
+            images[key] = ds.image(*key)
+        return images[key]
+
     per: dict[str, dict[str, int]] = {}
     adds_miss = adds_prefers = 0
+    split = (lambda s: [float(x) for x in s.split()])
     for r in rows:
         m = models[int(r["obj_id"])]
-        if oracle and r.get("adds_mm") and r["est_R"] and float(r["adds_mm"]) > 0.1 * float(r["diameter_mm"]):
-            adds_miss += 1
-            split = (lambda s: [float(x) for x in s.split()])
-            est = (np.reshape(split(r["est_R"]), (3, 3)), split(r["est_t"]), {})
-            gt = (np.reshape(split(r["gt_R"]), (3, 3)), split(r["gt_t"]), {})
-            iou_est, iou_gt = mask_ious(renderer, ds.image(int(r["scene_id"]), int(r["im_id"])), int(r["gt_id"]), m, est, gt)
-            adds_prefers += iou_est >= iou_gt - 0.005
         c = per.setdefault(r["obj_id"], {"targets": 0, "success": 0, "same_image": 0, "mask_prefers": 0})
         c["targets"] += 1
+        if not r["est_R"]:
+            continue
+        key = (int(r["scene_id"]), int(r["im_id"]))
+        joints = (lambda k: json.loads(r[k]) if r.get(k) else {})
+        est = (np.reshape(split(r["est_R"]), (3, 3)), split(r["est_t"]), joints("est_joints"))
+        gt = (np.reshape(split(r["gt_R"]), (3, 3)), split(r["gt_t"]), joints("gt_joints"))
+        ious: list = []
+
+        def mask_prefers() -> bool:
+            """The mask's IoU at the estimate is at least the truth's less 0.005 (computed once)."""
+            if not ious:
+                im = image_at(key)
+                if key not in visibles:
+                    visibles[key] = {g.gt_id: im.read_mask(g.gt_id, visible=True) for g in im.gt}
+                ious.extend(mask_ious(renderer, im, visibles[key], int(r["gt_id"]), m, est, gt))
+            return ious[0] >= ious[1] - 0.005
+
+        if oracle and r.get("adds_mm") and float(r["adds_mm"]) > 0.1 * float(r["diameter_mm"]):
+            adds_miss += 1
+            adds_prefers += mask_prefers()
         joints_ok = num(r, "joint_err_max") < 3 if r.get("joint_err_max") not in (None, "") else True
         if num(r, "rot_err_sym_deg") < 5 and joints_ok and num(r, "mspd_px") < 5:
             c["success"] += 1
             continue
-        if not r["est_R"]:
-            continue
-        key = (int(r["scene_id"]), int(r["im_id"]))
-        if key not in cams:
-            cams[key] = ds.image(*key).camera.K
-        split = (lambda s: [float(x) for x in s.split()])
-        joints = (lambda k: json.loads(r[k]) if r.get(k) else {})
-        est = (np.reshape(split(r["est_R"]), (3, 3)), split(r["est_t"]), joints("est_joints"))
-        gt = (np.reshape(split(r["gt_R"]), (3, 3)), split(r["gt_t"]), joints("gt_joints"))
-        if projected_surface_distance(m, cams[key], est, gt, a.samples) < a.same_px:
+        if projected_surface_distance(m, image_at(key).camera.K, est, gt, a.samples) < a.same_px:
             c["same_image"] += 1
         elif oracle:
-            iou_est, iou_gt = mask_ious(renderer, ds.image(*key), int(r["gt_id"]), m, est, gt)
-            c["mask_prefers"] += iou_est >= iou_gt - 0.005
+            c["mask_prefers"] += mask_prefers()
     cols = "| object | targets | success | misses | misses on the same pixels (< {:g} px) | success or same pixels |".format(a.same_px)
     if oracle:
         cols += " other misses the mask prefers | success, same pixels or mask prefers |"
