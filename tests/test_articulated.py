@@ -380,3 +380,40 @@ def test_refine_command_with_a_urdf(tmp_path, objects, renderer, camera):
     assert r.returncode == 0, r.stderr
     out = json.loads((tmp_path / "out" / "pose.json").read_text())
     assert abs(out["joints"]["hinge"] - 1.2) < np.radians(3) and (tmp_path / "out" / "overlay.png").is_file()
+
+
+def test_windowed_render_matches_the_full_frame(objects, renderer, camera):
+    """The articulated silhouette rendered on its own window of the image (also one the image's
+    border cuts) holds the full frame's pixels there and nothing of it lies outside; the IoU and
+    the contour computed from it are the full frame's."""
+    from finepose.fine.articulated import (articulated_contour, render_articulated, render_articulated_window,
+                                           silhouette_iou_articulated)
+
+    m = objects["ruler"]
+    q = {"fold1": 0.6, "fold2": -0.9}
+    for pixel in ([320.0, 240.0], [25.0, 460.0]):  # centred; half off the bottom-left corner
+        truth = viewpoint_to_pose(Viewpoint(30.0, 60.0, 0.0, 500.0), ray=camera.pixel_rays([pixel])[0])
+        full, names = render_articulated(renderer, camera, m, truth, q)
+        win, names_w, (x0, y0) = render_articulated_window(renderer, camera, m, truth, q)
+        h, w = win.mask.shape
+        assert names_w == names and 0 <= x0 and 0 <= y0 and x0 + w <= camera.width and y0 + h <= camera.height
+        np.testing.assert_array_equal(win.mask, full.mask[y0:y0 + h, x0:x0 + w])
+        assert full.mask.sum() == win.mask.sum() > 0
+        np.testing.assert_allclose(win.depth, full.depth[y0:y0 + h, x0:x0 + w], atol=1e-3)
+        # Against a mask shifted by 3 px, with something in front hiding part of it.
+        sil = full.mask > 0
+        mask = np.roll(sil, 3, axis=1)
+        hidden = np.zeros_like(sil)
+        hidden[:, : int(np.nonzero(sil.any(axis=0))[0].mean())] = True
+        for hid in (None, hidden):
+            s = sil & ~(hid & ~mask) if hid is not None else sil
+            expect = (s & mask).sum() / (s | mask).sum()
+            assert silhouette_iou_articulated(renderer, camera, m, truth, q, mask, hid) == pytest.approx(expect, abs=1e-12)
+        # The contour runs along the full frame's outer boundary (pixel centres), in image pixels.
+        from scipy.spatial import cKDTree
+
+        from finepose.render.contour import _outer_boundary
+
+        c = articulated_contour(renderer, camera, m, truth, q)
+        edge = cKDTree(_outer_boundary(sil, "test") + 0.5)
+        assert (~c.outside).sum() > 50 and edge.query(c.points)[0].max() < 1.0

@@ -29,7 +29,7 @@ from finepose.geometry.pose import Pose, rotation_exp, rotation_log, skew, so3_l
 from finepose.geometry.projection import backproject
 from finepose.models.articulated import ArticulatedModel
 from finepose.render.contour import _oriented, _outer_boundary, pixel_values, resample_closed, tangent_angles
-from finepose.render.renderer import RenderResult, Renderer, default_renderer
+from finepose.render.renderer import RenderResult, Renderer, default_renderer, points_window
 
 # The segmentation without a mask: GrabCut with wide seed margins, because the seed silhouette is
 # off in shape too (the links move with their joints). Measured on the synthetic articulated
@@ -44,6 +44,25 @@ def render_articulated(renderer: Renderer, camera: Camera, model: ArticulatedMod
     parts = model.posed_links(q)
     objs = [(m, pose @ Pose(T[:3, :3], T[:3, 3])) for _, m, T in parts]
     return renderer.render(camera, objs, **kwargs), [lk for lk, _, _ in parts]
+
+
+def render_articulated_window(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose,
+                              q: Mapping[str, float], margin_px: int = 2,
+                              **kwargs) -> tuple[RenderResult, list[str], tuple[int, int]]:
+    """:func:`render_articulated` on the smallest window of the image that holds the silhouette
+    (clipped to the image), and the window's top-left pixel ``(x0, y0)``: window pixel ``(u, v)``
+    is image pixel ``(u + x0, v + y0)``. The same pixels as the full frame's there, at a fraction
+    of the cost (a 145 x 45 px ruler: 1.2 against 8.5 ms a render, most of it reading the frame
+    back)."""
+    parts = model.posed_links(q)
+    objs = [(m, pose @ Pose(T[:3, :3], T[:3, 3])) for _, m, T in parts]
+    pts = np.vstack([p.apply(m.vertices) for m, p in objs])
+    x0, y0, x1, y1 = points_window(camera, pts, renderer.near_far[0], margin_px)
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, camera.width), min(y1, camera.height)
+    names = [lk for lk, _, _ in parts]
+    if x1 <= x0 or y1 <= y0:
+        return RenderResult(mask=np.zeros((1, 1), np.int32), depth=np.zeros((1, 1), np.float32)), names, (0, 0)
+    return renderer.render(camera.window(x0, y0, x1 - x0, y1 - y0), objs, **kwargs), names, (x0, y0)
 
 
 @dataclass
@@ -62,14 +81,14 @@ class LinkContour:
 def articulated_contour(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping[str, float],
                         n_points: int = 200) -> LinkContour:
     """The silhouette contour at (``pose``, ``q``)."""
-    res, names = render_articulated(renderer, camera, model, pose, q)
+    res, names, (x0, y0) = render_articulated_window(renderer, camera, model, pose, q)
     sil = res.mask > 0
     if not sil.any():
         raise FineposeError(f"model {model.name}: projects to nothing at this pose")
     boundary = _oriented(_outer_boundary(sil, f"model {model.name}"))
     inst = res.mask[boundary[:, 1], boundary[:, 0]] - 1
     z = res.depth[boundary[:, 1], boundary[:, 0]].astype(np.float64)
-    uv = boundary + 0.5
+    uv = boundary + np.array([x0 + 0.5, y0 + 0.5])
     p_model = (backproject(uv, z, camera.K) - pose.t) @ pose.R
     T = model.link_transforms(q)
     link_idx = np.array([model.links.index(names[i]) for i in inst])
@@ -138,11 +157,15 @@ def silhouette_iou_articulated(renderer: Renderer, camera: Camera, model: Articu
                                q: Mapping[str, float], mask: np.ndarray, hidden: np.ndarray | None = None) -> float:
     """IoU of the articulated silhouette at (``pose``, ``q``) with an observed mask (H, W); its
     pixels in ``hidden`` (H, W bool, under other things seen) outside the mask do not count."""
-    sil = render_articulated(renderer, camera, model, pose, q)[0].mask > 0
+    res, _, (x0, y0) = render_articulated_window(renderer, camera, model, pose, q, margin_px=1)
+    sil = res.mask > 0
+    h, w = sil.shape
+    seen = mask[y0:y0 + h, x0:x0 + w]
     if hidden is not None:
-        sil &= ~(hidden & ~mask)
-    union = np.logical_or(sil, mask).sum()
-    return float(np.logical_and(sil, mask).sum() / union) if union else 0.0
+        sil &= ~(hidden[y0:y0 + h, x0:x0 + w] & ~seen)
+    inter = int(np.logical_and(sil, seen).sum())
+    union = int(sil.sum()) + int(np.count_nonzero(mask)) - inter
+    return inter / union if union else 0.0
 
 
 def _model_points(model: ArticulatedModel, q: np.ndarray, link: np.ndarray, p_link: np.ndarray,
@@ -330,11 +353,12 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
                     iterations=len(trace), error_trace=trace, extra={"joints": q_final})
 
 
-def _tilt_polish(image, camera, model, best: Estimate, deg: float, short_args: tuple) -> Estimate:
+def _tilt_polish(image, camera, model, best: Estimate, deg: float, rounds: int, short_args: tuple) -> Estimate:
     """``best`` turned by +-``deg`` about the camera's x and y axes (through the posed object's
-    centre), each realigned briefly; among those whose silhouette IoU stays within 0.003 of
-    ``best``'s, the one whose rendering's shading agrees best with the image, if better than
-    ``best``'s (a flat part tilted a few degrees keeps its outline but moves its colour pattern)."""
+    centre), each realigned for ``rounds`` rounds on the contour alone; among those whose
+    silhouette IoU stays within 0.003 of ``best``'s, the one whose rendering's shading agrees best
+    with the image, if better than ``best``'s (a flat part tilted a few degrees keeps its outline
+    but moves its colour pattern)."""
     from scipy.spatial.transform import Rotation
 
     from finepose.fine.refine import render_shading_agreement
@@ -343,14 +367,18 @@ def _tilt_polish(image, camera, model, best: Estimate, deg: float, short_args: t
     q = best.extra["joints"]
 
     def shade(pose, qq):
-        return render_shading_agreement(render_articulated(renderer, camera, model, pose, qq, rgb=True)[0], (0, 0), image)
+        res, _, offset = render_articulated_window(renderer, camera, model, pose, qq, margin_px=4, rgb=True)
+        return render_shading_agreement(res, offset, image)
 
     centre = best.pose.R @ model.vertices(q).mean(axis=0) + best.pose.t
     chosen, chosen_shade = best, shade(best.pose, q)
+    # The shape-feature anchors would cost more than the probes themselves and gain nothing here
+    # (the turn is small): features "none".
+    args = short_args[:3] + (rounds,) + short_args[4:11] + ("none",) + short_args[12:]
     for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)):
         for sign in (1.0, -1.0):
             dR = Rotation.from_rotvec(sign * np.radians(deg) * np.array(axis)).as_matrix()
-            est = _align(image, camera, model, Pose(dR @ best.pose.R, dR @ (best.pose.t - centre) + centre), q, *short_args)
+            est = _align(image, camera, model, Pose(dR @ best.pose.R, dR @ (best.pose.t - centre) + centre), q, *args)
             if est.ok and est.score >= best.score - 0.003:
                 v = shade(est.pose, est.extra["joints"])
                 if v > chosen_shade:
@@ -375,7 +403,8 @@ def refine_articulated(
     huber_px: float = 2.0,
     rigid_rounds: int = 0,
     rigid_restart_rounds: int = 3,
-    tilt_polish_deg: float = 0.0,
+    tilt_polish_deg: float = 4.0,
+    tilt_polish_rounds: int = 2,
     restart_below: float = 0.95,
     restart_deg: float = 30.0,
     segment_rounds: int = 2,
@@ -409,15 +438,15 @@ def refine_articulated(
     joints for the first 3 rounds of every alignment instead (``rigid_rounds=3``) gave 0.736 on the
     separate set but 0.684 on the test set. Only with a given ``mask``: against a segmentation's
     outline it cost (the test scenes without masks: success 0.324 -> 0.320, 0.82 -> 0.98 s per
-    object). ``tilt_polish_deg`` (with a mask; 0, the default: off): the result turned by
-    +-that many degrees about the camera's x and y axes, each realigned for ``screen_rounds``
-    rounds, and the one whose rendering's shading agrees best with the image kept at an IoU within
-    0.003 (:func:`_tilt_polish`: flat parts tilted a few degrees keep their outline but not their
-    colour pattern). At 4 deg on the synthetic scenes with oracle masks: separate set 0.720 ->
-    0.776, test scenes 0.713 -> 0.770 (ruler 0.587 -> 0.696, scissors 0.657 -> 0.716, laptop
-    unchanged), but 0.48 -> 1.54 s per object median, over the 0.6 s aimed at, hence off by default
-    (realigning on the contour alone: 0.752 at 0.91 s on the separate set; realigning only the
-    best-shaded turn: 0.728 at 0.77 s). Each round is a bounded least-squares problem solved with its analytic
+    object). ``tilt_polish_deg`` (with a mask; 0: off): the result turned by +-that many degrees
+    about the camera's x and y axes, each realigned for ``tilt_polish_rounds`` rounds on the
+    contour alone, and the one whose rendering's shading agrees best with the image kept at an IoU
+    within 0.003 (:func:`_tilt_polish`: flat parts tilted a few degrees keep their outline but not
+    their colour pattern). On the synthetic scenes with oracle masks: separate set 0.728 -> 0.776,
+    test scenes 0.725 -> 0.783 (ruler 56 -> 67 of 92, scissors 45 -> 47 of 67, laptop 76 -> 77 of
+    85) at 0.51 s per object median; 3 / 6 deg gave 0.792 / 0.792 on the separate set, 1 / 3
+    rounds 0.752 / 0.744, the joints held 0.752, 4 rounds with each probe's own shape-feature
+    anchors (the first form, stop 26) 0.760 at about twice the cost. Each round is a bounded least-squares problem solved with its analytic
     Jacobian (pose on the left, joints through the kinematic chain).
     Returns an :class:`Estimate` whose ``extra["joints"]`` holds the joint values (rad / mm) and
     ``score`` the silhouette IoU with the object's mask. ``outside_falloff``: residuals that put the
@@ -522,7 +551,7 @@ def refine_articulated(
             if est.ok and est.score > best.score:
                 best = est
     if mask is not None and tilt_polish_deg > 0 and best.ok:
-        best = _tilt_polish(image, camera, model, best, tilt_polish_deg, short)
+        best = _tilt_polish(image, camera, model, best, tilt_polish_deg, tilt_polish_rounds, short)
     if mask is None and best.ok and segment_rounds > 1:
         # Cut the object out again with the refined silhouette as the seed, and align once more.
         try:

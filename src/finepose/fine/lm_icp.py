@@ -85,21 +85,21 @@ def project_with_jacobian(camera: Camera, pose: Pose | tuple[np.ndarray, np.ndar
     v = fy * Y / Z + camera.cy
     if not jacobian:
         return np.column_stack([u, v]), None, Z
-    # d(uv)/dXc
-    dP = np.zeros((len(Xc), 2, 3))
-    dP[:, 0, 0] = fx / Z
-    dP[:, 0, 1] = s / Z
-    dP[:, 0, 2] = -(fx * X + s * Y) / Z**2
-    dP[:, 1, 1] = fy / Z
-    dP[:, 1, 2] = -fy * Y / Z**2
-    # dXc/dw = -[Xc - t]x, dXc/dv = I
-    r = Xc - t
-    dX = np.zeros((len(Xc), 3, 6))
-    dX[:, 0, 1], dX[:, 0, 2] = r[:, 2], -r[:, 1]
-    dX[:, 1, 0], dX[:, 1, 2] = -r[:, 2], r[:, 0]
-    dX[:, 2, 0], dX[:, 2, 1] = r[:, 1], -r[:, 0]
-    dX[:, :, 3:] = np.eye(3)
-    return np.column_stack([u, v]), np.einsum("nij,njk->nik", dP, dX), Z
+    # d(uv)/dXc = [[a0, a1, a2], [0, b1, b2]]; dXc/dw = -[r]x with r = Xc - t, dXc/dv = I;
+    # their product written out (a third of the time of building both and multiplying).
+    a0, a1, a2 = fx / Z, s / Z, -(fx * X + s * Y) / Z**2
+    b1, b2 = fy / Z, -fy * Y / Z**2
+    r0, r1, r2 = X - t[0], Y - t[1], Xc[:, 2] - t[2]
+    J = np.empty((len(Xc), 2, 6))
+    J[:, 0, 0] = a2 * r1 - a1 * r2
+    J[:, 0, 1] = a0 * r2 - a2 * r0
+    J[:, 0, 2] = a1 * r0 - a0 * r1
+    J[:, 0, 3], J[:, 0, 4], J[:, 0, 5] = a0, a1, a2
+    J[:, 1, 0] = b2 * r1 - b1 * r2
+    J[:, 1, 1] = -b2 * r0
+    J[:, 1, 2] = b1 * r0
+    J[:, 1, 3], J[:, 1, 4], J[:, 1, 5] = 0.0, b1, b2
+    return np.column_stack([u, v]), J, Z
 
 
 @dataclass

@@ -28,12 +28,19 @@ def skew(w: np.ndarray) -> np.ndarray:
 def rotation_exp(w: np.ndarray) -> np.ndarray:
     """Rotation matrix of a rotation vector ``w`` (3,), radians (Rodrigues; a closed form that hot
     loops call far faster than SciPy's ``Rotation``)."""
-    w = np.asarray(w, dtype=np.float64)
-    theta = float(np.sqrt(w @ w))
-    K = skew(w)
-    if theta < 1e-8:
-        return np.eye(3) + K + 0.5 * (K @ K)
-    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta**2) * (K @ K)
+    x, y, z = float(w[0]), float(w[1]), float(w[2])
+    xx, yy, zz = x * x, y * y, z * z
+    theta2 = xx + yy + zz
+    if theta2 < 1e-16:
+        a, b = 1.0, 0.5
+    else:
+        theta = np.sqrt(theta2)
+        a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / theta2
+    # I + a [w]x + b [w]x^2, written out ([w]x^2 = w w^T - |w|^2 I)
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    return np.array([[1.0 - b * (yy + zz), bxy - a * z, bxz + a * y],
+                     [bxy + a * z, 1.0 - b * (xx + zz), byz - a * x],
+                     [bxz - a * y, byz + a * x, 1.0 - b * (xx + yy)]])
 
 
 def so3_left_jacobian(w: np.ndarray) -> np.ndarray:

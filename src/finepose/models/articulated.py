@@ -156,8 +156,16 @@ class ArticulatedModel:
         return self._stack(self.posed_links(q)).astype(np.float64)
 
     def diameter_at(self, q: Mapping[str, float] | None = None) -> float:
-        """The diameter (mm) at configuration ``q`` (default: :meth:`default_q`)."""
-        return self.posed(q or self.default_q()).diameter_mm
+        """The diameter (mm) at configuration ``q`` (default: :meth:`default_q`); remembered per
+        configuration (each alignment asks for its start's)."""
+        q = q or self.default_q()
+        key = tuple(sorted((k, float(v)) for k, v in q.items()))
+        cache = self.__dict__.setdefault("_diameters", {})
+        if key not in cache:
+            if len(cache) > 256:
+                cache.clear()
+            cache[key] = self.posed(q).diameter_mm
+        return cache[key]
 
     @property
     def diameter_mm(self) -> float:

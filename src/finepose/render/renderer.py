@@ -345,7 +345,13 @@ def silhouette_window(
 
     Falls back to a 3x canvas around the image when part of the model is behind the near plane
     (its projection is then unbounded)."""
-    pts = pose.apply(model.vertices)
+    return points_window(camera, pose.apply(model.vertices), near_mm, margin_px)
+
+
+def points_window(camera: Camera, points_cam: np.ndarray, near_mm: float = 10.0, margin_px: int = 2) -> tuple[int, int, int, int]:
+    """:func:`silhouette_window` of camera-frame points ``points_cam`` (N, 3) mm (a mesh's vertices,
+    or several meshes')."""
+    pts = points_cam
     if pts[:, 2].min() <= near_mm:
         return -camera.width, -camera.height, 2 * camera.width, 2 * camera.height
     uv = camera.project(pts)
