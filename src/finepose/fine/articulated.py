@@ -355,10 +355,10 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
 
 def _tilt_polish(image, camera, model, best: Estimate, deg: float, rounds: int, short_args: tuple) -> Estimate:
     """``best`` turned by +-``deg`` about the camera's x and y axes (through the posed object's
-    centre), each realigned for ``rounds`` rounds on the contour alone; among those whose
-    silhouette IoU stays within 0.003 of ``best``'s, the one whose rendering's shading agrees best
-    with the image, if better than ``best``'s (a flat part tilted a few degrees keeps its outline
-    but moves its colour pattern)."""
+    centre), each realigned for ``rounds`` rounds on the contour alone; among ``best`` and these,
+    of those whose silhouette IoU is within 0.003 of the highest, the one whose rendering's shading
+    agrees best with the image (a flat part tilted a few degrees keeps its outline but moves its
+    colour pattern)."""
     from scipy.spatial.transform import Rotation
 
     from finepose.fine.refine import render_shading_agreement
@@ -371,19 +371,22 @@ def _tilt_polish(image, camera, model, best: Estimate, deg: float, rounds: int, 
         return render_shading_agreement(res, offset, image)
 
     centre = best.pose.R @ model.vertices(q).mean(axis=0) + best.pose.t
-    chosen, chosen_shade = best, shade(best.pose, q)
+    best_shade = shade(best.pose, q)
     # The shape-feature anchors would cost more than the probes themselves and gain nothing here
     # (the turn is small): features "none".
     args = short_args[:3] + (rounds,) + short_args[4:11] + ("none",) + short_args[12:]
+    fits = [best]
     for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)):
         for sign in (1.0, -1.0):
             dR = Rotation.from_rotvec(sign * np.radians(deg) * np.array(axis)).as_matrix()
             est = _align(image, camera, model, Pose(dR @ best.pose.R, dR @ (best.pose.t - centre) + centre), q, *args)
-            if est.ok and est.score >= best.score - 0.003:
-                v = shade(est.pose, est.extra["joints"])
-                if v > chosen_shade:
-                    chosen, chosen_shade = est, v
-    return chosen
+            if est.ok:
+                fits.append(est)
+    # The silhouette first (a probe that covers the mask clearly better wins outright), the shading
+    # among fits that cover it equally well.
+    top = max(f.score for f in fits)
+    return max((f for f in fits if f.score >= top - 0.003),
+               key=lambda f: best_shade if f is best else shade(f.pose, f.extra["joints"]))
 
 
 def refine_articulated(
@@ -440,13 +443,14 @@ def refine_articulated(
     outline it cost (the test scenes without masks: success 0.324 -> 0.320, 0.82 -> 0.98 s per
     object). ``tilt_polish_deg`` (with a mask; 0: off): the result turned by +-that many degrees
     about the camera's x and y axes, each realigned for ``tilt_polish_rounds`` rounds on the
-    contour alone, and the one whose rendering's shading agrees best with the image kept at an IoU
-    within 0.003 (:func:`_tilt_polish`: flat parts tilted a few degrees keep their outline but not
-    their colour pattern). On the synthetic scenes with oracle masks: separate set 0.728 -> 0.776,
-    test scenes 0.725 -> 0.783 (ruler 56 -> 67 of 92, scissors 45 -> 47 of 67, laptop 76 -> 77 of
-    85) at 0.51 s per object median; 3 / 6 deg gave 0.792 / 0.792 on the separate set, 1 / 3
-    rounds 0.752 / 0.744, the joints held 0.752, 4 rounds with each probe's own shape-feature
-    anchors (the first form, stop 26) 0.760 at about twice the cost. Each round is a bounded least-squares problem solved with its analytic
+    contour alone; of the fit and these, among those whose silhouette IoU is within 0.003 of the
+    highest, the one whose rendering's shading agrees best with the image (:func:`_tilt_polish`:
+    flat parts tilted a few degrees keep their outline but not their colour pattern). On the
+    synthetic scenes with oracle masks: separate set 0.728 -> 0.784, test scenes 0.725 -> 0.791
+    (ruler 56 -> 67 of 92, scissors 45 -> 49 of 67, laptop 76 -> 77 of 85) at 0.48 s per object
+    median; a probe kept only at the fit's own IoU: 0.776 / 0.783; 3 / 6 deg gave 0.792 / 0.792 on
+    the separate set, 1 / 3 rounds 0.752 / 0.744, the joints held 0.752, 4 rounds with each
+    probe's own shape-feature anchors (the first form, stop 26) 0.760 at about twice the cost. Each round is a bounded least-squares problem solved with its analytic
     Jacobian (pose on the left, joints through the kinematic chain).
     Returns an :class:`Estimate` whose ``extra["joints"]`` holds the joint values (rad / mm) and
     ``score`` the silhouette IoU with the object's mask. ``outside_falloff``: residuals that put the
