@@ -41,9 +41,14 @@ def render_articulated(renderer: Renderer, camera: Camera, model: ArticulatedMod
                        **kwargs) -> tuple[RenderResult, list[str]]:
     """Every link at ``pose`` and configuration ``q`` in one frame; instance ``i + 1`` in the mask is
     link ``names[i]``. ``kwargs`` go to :meth:`Renderer.render` (``rgb=True`` etc.)."""
+    objs, names = _posed_links(model, pose, q)
+    return renderer.render(camera, objs, **kwargs), names
+
+
+def _posed_links(model: ArticulatedModel, pose: Pose, q: Mapping[str, float]) -> tuple[list, list[str]]:
+    """(link model, camera pose) of every link with geometry, and the links' names."""
     parts = model.posed_links(q)
-    objs = [(m, pose @ Pose(T[:3, :3], T[:3, 3])) for _, m, T in parts]
-    return renderer.render(camera, objs, **kwargs), [lk for lk, _, _ in parts]
+    return [(m, pose @ Pose(T[:3, :3], T[:3, 3])) for _, m, T in parts], [lk for lk, _, _ in parts]
 
 
 def render_articulated_window(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose,
@@ -54,12 +59,10 @@ def render_articulated_window(renderer: Renderer, camera: Camera, model: Articul
     is image pixel ``(u + x0, v + y0)``. The same pixels as the full frame's there, at a fraction
     of the cost (a 145 x 45 px ruler: 1.2 against 8.5 ms a render, most of it reading the frame
     back)."""
-    parts = model.posed_links(q)
-    objs = [(m, pose @ Pose(T[:3, :3], T[:3, 3])) for _, m, T in parts]
+    objs, names = _posed_links(model, pose, q)
     pts = np.vstack([p.apply(m.vertices) for m, p in objs])
     x0, y0, x1, y1 = points_window(camera, pts, renderer.near_far[0], margin_px)
     x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, camera.width), min(y1, camera.height)
-    names = [lk for lk, _, _ in parts]
     if x1 <= x0 or y1 <= y0:
         return RenderResult(mask=np.zeros((1, 1), np.int32), depth=np.zeros((1, 1), np.float32)), names, (0, 0)
     return renderer.render(camera.window(x0, y0, x1 - x0, y1 - y0), objs, **kwargs), names, (x0, y0)

@@ -351,10 +351,9 @@ def silhouette_window(
 def points_window(camera: Camera, points_cam: np.ndarray, near_mm: float = 10.0, margin_px: int = 2) -> tuple[int, int, int, int]:
     """:func:`silhouette_window` of camera-frame points ``points_cam`` (N, 3) mm (a mesh's vertices,
     or several meshes')."""
-    pts = points_cam
-    if pts[:, 2].min() <= near_mm:
+    if points_cam[:, 2].min() <= near_mm:
         return -camera.width, -camera.height, 2 * camera.width, 2 * camera.height
-    uv = camera.project(pts)
+    uv = camera.project(points_cam)
     lo = np.floor(uv.min(axis=0)).astype(int) - margin_px
     hi = np.ceil(uv.max(axis=0)).astype(int) + margin_px + 1
     # A window larger than a 3x canvas would be a huge render for a model filling the view.
