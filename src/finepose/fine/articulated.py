@@ -409,7 +409,7 @@ def refine_articulated(
     huber_px: float = 2.0,
     rigid_rounds: int = 0,
     rigid_restart_rounds: int = 3,
-    tilt_polish_deg: float = 4.0,
+    tilt_polish_deg: float = 6.0,
     tilt_polish_rounds: int = 2,
     restart_below: float = 0.95,
     restart_deg: float = 30.0,
@@ -449,11 +449,12 @@ def refine_articulated(
     contour alone; of the fit and these, among those whose silhouette IoU is within 0.003 of the
     highest, the one whose rendering's shading agrees best with the image (:func:`_tilt_polish`:
     flat parts tilted a few degrees keep their outline but not their colour pattern). On the
-    synthetic scenes with oracle masks: separate set 0.728 -> 0.784, test scenes 0.725 -> 0.791
-    (ruler 56 -> 67 of 92, scissors 45 -> 49 of 67, laptop 76 -> 77 of 85) at 0.48 s per object
-    median; a probe kept only at the fit's own IoU: 0.776 / 0.783; 3 / 6 deg gave 0.792 / 0.792 on
-    the separate set, 1 / 3 rounds 0.752 / 0.744, the joints held 0.752, 4 rounds with each
-    probe's own shape-feature anchors (the first form, stop 26) 0.760 at about twice the cost. Each round is a bounded least-squares problem solved with its analytic
+    synthetic scenes with oracle masks: separate set 0.728 -> 0.800, test scenes 0.725 -> 0.799
+    (ruler 56 -> 69 of 92, scissors 45 -> 48 of 67, laptop 76 -> 78 of 85) at 0.56 s per object
+    median; at 4 deg 0.784 / 0.791 (the same cost); a probe kept only at the fit's own IoU (4 deg):
+    0.776 / 0.783; 1 / 3 rounds 0.752 / 0.744, the joints held 0.752, 4 rounds with each probe's
+    own shape-feature anchors (the first form, stop 26) 0.760 at about twice the cost (4 deg,
+    separate set). Each round is a bounded least-squares problem solved with its analytic
     Jacobian (pose on the left, joints through the kinematic chain).
     Returns an :class:`Estimate` whose ``extra["joints"]`` holds the joint values (rad / mm) and
     ``score`` the silhouette IoU with the object's mask. ``outside_falloff``: residuals that put the
