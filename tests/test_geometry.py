@@ -200,3 +200,17 @@ def test_so3_left_jacobian_and_its_inverse():
     num = np.array([approx_fprime(np.zeros(3), lambda d, i=i: rotation_log(rotation_exp(w + d) @ rotation_exp(w).T)[i], 1e-7)
                     for i in range(3)])
     np.testing.assert_allclose(so3_left_jacobian(w), num, atol=1e-5)
+
+
+def test_turns_about_camera_axes_keep_the_centre():
+    from finepose.geometry.pose import rotation_exp, turns_about_camera_axes
+
+    pose = Pose(rotation_exp(np.array([0.3, -0.2, 0.5])), np.array([20.0, -10.0, 800.0]))
+    centre = np.array([35.0, 5.0, 790.0])
+    for turned, axis in zip(turns_about_camera_axes(pose, 6.0, centre), ([1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0])):
+        dR = turned.R @ pose.R.T
+        np.testing.assert_allclose(dR, rotation_exp(np.radians(6.0) * np.array(axis, float)), atol=1e-12)
+        # The model point at the centre stays where it was; the default pivot is the model origin.
+        p = pose.R.T @ (centre - pose.t)
+        np.testing.assert_allclose(turned.R @ p + turned.t, centre, atol=1e-9)
+    assert all(np.array_equal(t.t, pose.t) for t in turns_about_camera_axes(pose, 6.0))

@@ -24,8 +24,10 @@ from scipy.spatial import cKDTree
 
 from finepose.errors import FineposeError
 from finepose.estimate import Estimate
+from finepose.fine.refine import render_shading_agreement, window_iou
 from finepose.geometry.camera import Camera
-from finepose.geometry.pose import Pose, rotation_exp, rotation_log, skew, so3_left_jacobian, so3_left_jacobian_inverse
+from finepose.geometry.pose import (Pose, rotation_exp, rotation_log, skew, so3_left_jacobian, so3_left_jacobian_inverse,
+                                     turns_about_camera_axes)
 from finepose.geometry.projection import backproject
 from finepose.models.articulated import ArticulatedModel
 from finepose.render.contour import _oriented, _outer_boundary, pixel_values, resample_closed, tangent_angles
@@ -160,15 +162,8 @@ def silhouette_iou_articulated(renderer: Renderer, camera: Camera, model: Articu
                                q: Mapping[str, float], mask: np.ndarray, hidden: np.ndarray | None = None) -> float:
     """IoU of the articulated silhouette at (``pose``, ``q``) with an observed mask (H, W); its
     pixels in ``hidden`` (H, W bool, under other things seen) outside the mask do not count."""
-    res, _, (x0, y0) = render_articulated_window(renderer, camera, model, pose, q, margin_px=1)
-    sil = res.mask > 0
-    h, w = sil.shape
-    seen = mask[y0:y0 + h, x0:x0 + w]
-    if hidden is not None:
-        sil &= ~(hidden[y0:y0 + h, x0:x0 + w] & ~seen)
-    inter = int(np.logical_and(sil, seen).sum())
-    union = int(sil.sum()) + int(np.count_nonzero(mask)) - inter
-    return inter / union if union else 0.0
+    res, _, offset = render_articulated_window(renderer, camera, model, pose, q, margin_px=1)
+    return window_iou(res, offset, mask, hidden)
 
 
 def _model_points(model: ArticulatedModel, q: np.ndarray, link: np.ndarray, p_link: np.ndarray,
@@ -362,10 +357,6 @@ def _tilt_polish(image, camera, model, best: Estimate, deg: float, rounds: int, 
     of those whose silhouette IoU is within 0.003 of the highest, the one whose rendering's shading
     agrees best with the image (a flat part tilted a few degrees keeps its outline but moves its
     colour pattern)."""
-    from scipy.spatial.transform import Rotation
-
-    from finepose.fine.refine import render_shading_agreement
-
     renderer = short_args[1]
     q = best.extra["joints"]
 
@@ -379,12 +370,10 @@ def _tilt_polish(image, camera, model, best: Estimate, deg: float, rounds: int, 
     # (the turn is small): features "none".
     args = short_args[:3] + (rounds,) + short_args[4:11] + ("none",) + short_args[12:]
     fits = [best]
-    for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)):
-        for sign in (1.0, -1.0):
-            dR = Rotation.from_rotvec(sign * np.radians(deg) * np.array(axis)).as_matrix()
-            est = _align(image, camera, model, Pose(dR @ best.pose.R, dR @ (best.pose.t - centre) + centre), q, *args)
-            if est.ok:
-                fits.append(est)
+    for start in turns_about_camera_axes(best.pose, deg, centre):
+        est = _align(image, camera, model, start, q, *args)
+        if est.ok:
+            fits.append(est)
     # The silhouette first (a probe that covers the mask clearly better wins outright), the shading
     # among fits that cover it equally well.
     top = max(f.score for f in fits)

@@ -19,7 +19,7 @@ from finepose.fine.evidence import (
 from finepose.fine.features import Matches
 from finepose.fine.lm_icp import ImageEvidence, IcpResult, lm_icp
 from finepose.geometry.camera import Camera
-from finepose.geometry.pose import Pose
+from finepose.geometry.pose import Pose, turns_about_camera_axes
 from finepose.geometry.viewpoint import icosphere_directions
 from finepose.models.object_model import ObjectModel
 from finepose.render.contour import contour_from_render, model_contour, pixel_values, tangent_angles
@@ -31,7 +31,7 @@ SHADING_RANK_WEIGHT = 0.25
 GRADIENT_RANK_WEIGHT = 1.0
 
 
-def _window_iou(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarray | None = None) -> float:
+def window_iou(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarray | None = None) -> float:
     """IoU of a window render's silhouette (top-left pixel ``offset``) with a mask (H, W); the
     silhouette's pixels in ``hidden`` (H, W; where other things are seen) do not count."""
     x0, y0 = offset
@@ -51,7 +51,7 @@ def silhouette_iou(renderer: Renderer, camera: Camera, model: ObjectModel, pose:
     """IoU of the model's rendered silhouette at ``pose`` with an observed mask (H, W); its pixels
     in ``hidden`` (H, W bool, where other things are seen) do not count."""
     res, offset = renderer.render_window(camera, model, pose, margin_px=1)
-    return _window_iou(res, offset, mask, hidden)
+    return window_iou(res, offset, mask, hidden)
 
 
 def depth_search(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, mask: np.ndarray,
@@ -118,7 +118,7 @@ def _fit(renderer, camera, model, pose, ev: Evidence, edges, n_points: int = 120
     Silhouette pixels and contour points in ``ev.hidden`` (under other things seen) do not count."""
     hidden = ev.hidden
     res, offset = renderer.render_window(camera, model, pose, margin_px=1)
-    iou = _window_iou(res, offset, ev.mask, hidden)
+    iou = window_iou(res, offset, ev.mask, hidden)
     try:
         c = contour_from_render(res, offset, camera, pose, n_points, model.name)
     except FineposeError:
@@ -234,9 +234,7 @@ def _hypotheses(init: Pose, model: ObjectModel, spread_deg: float) -> list[Pose]
     turns are where silhouettes mislead most), and its discrete-symmetry images."""
     hyps = [init]
     if spread_deg > 0:
-        for axis in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0)):
-            dR = Rotation.from_rotvec(np.radians(spread_deg) * np.array(axis, float)).as_matrix()
-            hyps.append(Pose(dR @ init.R, init.t))
+        hyps += turns_about_camera_axes(init, spread_deg)
     for S in model.symmetries_discrete:
         Sp = Pose(S[:3, :3], S[:3, 3])
         hyps.append(init @ Sp.inverse())

@@ -170,9 +170,7 @@ class ArticulatedModel:
     @property
     def diameter_mm(self) -> float:
         """The diameter at the default configuration (mm)."""
-        if not hasattr(self, "_diameter"):
-            self._diameter = self.diameter_at()
-        return self._diameter
+        return self.diameter_at()
 
     @property
     def has_color(self) -> bool:
