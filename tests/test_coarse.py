@@ -187,3 +187,70 @@ def test_box_search_finds_the_hidden_part(renderer, camera, lmo_models, small_li
             good[search] += bool(abs(best.pose.t[2] - truth.t[2]) < 0.05 * truth.t[2]
                                  and M.rotation_error_deg(best.pose.R, truth.R) < 20.0)
     assert good[True] >= 4 and good[False] <= 2, good
+
+
+def test_colour_cells_keep_the_black_out():
+    """A cell's colour is the mean of the masked pixels only: cells the mask half covers keep the
+    object's colour, not a blend with the black around it; the cover is the masked share."""
+    import cv2
+
+    from finepose.coarse.library import cells_to_lab, colour_cells
+
+    rgb = np.zeros((1, 64, 64, 3), np.uint8)
+    rgb[0, :, :32] = (200, 30, 40)
+    rgb[0, :, 32:] = (20, 60, 220)
+    mask = np.zeros((1, 64, 64), np.uint8)
+    mask[0, 10:54, 6:58] = 255  # edges at 6 and 58 cut cells of 4 px in half; 10 and 54 do not
+    cells = colour_cells(rgb, mask, 16)
+    assert cells.shape == (1, 16, 16, 4)
+    lab = cells_to_lab(cells)[0].reshape(16, 16, 4)
+
+    def lab_of(c):
+        return cv2.cvtColor(np.array([[c]], np.float32) / 255.0, cv2.COLOR_RGB2Lab)[0, 0]
+
+    np.testing.assert_allclose(lab[5, 1, :3], lab_of((200, 30, 40)), atol=1e-3)  # half covered (x 4..7)
+    np.testing.assert_allclose(lab[5, 14, :3], lab_of((20, 60, 220)), atol=1e-3)  # half covered (x 56..59)
+    np.testing.assert_allclose(lab[5, 6, :3], lab_of((200, 30, 40)), atol=1e-3)
+    assert lab[5, 1, 3] == pytest.approx(0.5) and lab[5, 6, 3] == pytest.approx(1.0) and lab[0, 6, 3] == 0.0
+    # Any crop size: cells by area resampling where the crop is not a whole number of cells.
+    odd = colour_cells(rgb[:, :60, :60], mask[:, :60, :60], 16)
+    assert odd.shape == (1, 16, 16, 4) and 0.0 <= odd[..., 3].min() and odd[..., 3].max() <= 1.0 + 1e-6
+
+
+def test_colour_layout_distance():
+    """Zero for a layout against itself, larger for swapped colours than for a small change, and the
+    largest found for layouts that share no covered cell; lightness counts as weighted."""
+    from finepose.coarse.identify import colour_layout_distance
+
+    rng = np.random.default_rng(1)
+    a = np.concatenate([rng.uniform(-60, 60, (1, 64, 3)), np.ones((1, 64, 1))], axis=-1).astype(np.float32)
+    a[0, :32, 3] = 0.0  # half the cells uncovered
+    near = a.copy()
+    near[..., 1:3] += 2.0
+    swapped = a.copy()
+    swapped[0, 32:, :3] = a[0, 32:, :3][::-1]
+    apart = a.copy()
+    apart[..., 3] = 1.0 - a[..., 3]
+    lighter = a.copy()
+    lighter[..., 0] += 10.0
+    d = colour_layout_distance(a, np.concatenate([a, near, swapped, apart, lighter]))[0]
+    assert d[0] == pytest.approx(0.0, abs=1e-3) and d[1] == pytest.approx(8.0, rel=1e-4)
+    assert d[2] > 10 * d[1] and d[3] == pytest.approx(d.max()) and d[4] == pytest.approx(0.0, abs=1e-3)
+    assert colour_layout_distance(a, lighter, lightness_weight=1.0)[0, 0] == pytest.approx(100.0, rel=1e-4)
+
+
+def test_colour_layout_finds_the_view_and_roll(renderer, camera, lmo_models, small_library):
+    """The colour layout alone (no HOG, no silhouette IoU) ranks a view within 20 deg of the truth
+    first for a coloured object seen at a library view turned in the image plane."""
+    found = 0
+    for e in (200, 215, 230):  # the duck (obj 9): yellow with an orange beak
+        obj = int(small_library.obj_ids[e])
+        truth = viewpoint_to_pose(Viewpoint(float(small_library.azimuth_deg[e]), float(small_library.elevation_deg[e]), 30.0, 700.0),
+                                  ray=camera.pixel_rays([[320.0, 240.0]])[0])
+        res = renderer.render(camera, [(lmo_models[obj], truth)], rgb=True, ambient=0.45)
+        ys, xs = np.nonzero(res.mask)
+        box = (xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1)
+        best = coarse_hypotheses(small_library, res.rgb, camera, box, obj_ids=[obj], top_k=1, mask=res.mask > 0,
+                                 appearance_weight=0.0, iou_weight=0.0, colour_layout_weight=1.0)[0]
+        found += M.rotation_error_deg(best.pose.R, truth.R) < 20.0
+    assert found >= 2

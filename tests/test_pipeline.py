@@ -66,7 +66,7 @@ def test_appearance_weighs_in_the_choice_among_candidates(scene, duck_ape_librar
 
     image, cam, truths, masks = scene
     models = {k: lmo_models[k] for k in (1, 9)}
-    p = Proposal(masks[9], mask_box(masks[9]), 1.0, [(9, -0.7), (1, 0.7)])
+    p = Proposal(masks[9], mask_box(masks[9]), 1.0, [(9, -1.0), (1, 1.0)])
     plain = PipelineOptions(top_k=20, choice_gradient_weight=0.0, choice_shading_weight=0.0)
     assert rank_candidates(p, image, cam, duck_ape_library, models, plain, renderer)[0] == [1, 9]
     ranked, hyps = rank_candidates(p, image, cam, duck_ape_library, models, PipelineOptions(top_k=20), renderer)

@@ -75,6 +75,15 @@ class PipelineOptions:
             mask often misses a hidden part of the object or takes in a bit of a neighbour, and
             the exemplars fill the whole object's box. Full tier: see the README (synthetic
             LM-O AR_MSPD 0.555 -> 0.641, real 0.124 -> 0.133).
+        colour_layout_weight: weight of the colour layout in the coarse score
+            (:func:`~finepose.coarse.identify.coarse_hypotheses`: which side of the object shows
+            which colour, 16 x 16 cells of chroma, z-scored per object so it ranks views, not
+            objects). Full tier against 0: separate synthetic LM-O set AR_MSPD 0.662 -> 0.706
+            (within 6 deg 0.566 -> 0.640), test scenes 0.658 -> 0.658 (0.595 -> 0.598, ADD-S 0.575
+            -> 0.595), synthetic YCB 0.207 -> 0.210, real LM-O 0.133 -> 0.129 (identification
+            0.206 -> 0.214); box tier: real LM-O 0.662 either way (ADD-S 0.589 -> 0.611), the
+            articulated objects' separate set with the oracle mask 0.416 -> 0.504 of targets within
+            5 deg, 3 deg and 5 px.
         max_refine: at most this many (proposal, object) pairs are refined per image, the
             strongest proposals first (bounds the time per image).
         max_iterations: LM-ICP iterations per refinement.
@@ -109,6 +118,7 @@ class PipelineOptions:
     prescreen: int = 5
     prescreen_gradient_weight: float = 2.0
     box_search: bool = True
+    colour_layout_weight: float = 1.0
     choice_gradient_weight: float = 1.0
     choice_shading_weight: float = 0.5
     max_refine: int = 8
@@ -222,7 +232,7 @@ def rank_candidates(p: Proposal, image: np.ndarray, camera: Camera, library: Lib
 
     cands = [o for o in p.obj_ids if o in models]
     hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=max(opt.top_k, opt.prescreen) * len(cands),
-                             mask=p.mask, box_search=opt.box_search)
+                             mask=p.mask, box_search=opt.box_search, colour_layout_weight=opt.colour_layout_weight)
     best: dict[int, Hypothesis] = {}
     for h in hyps[: opt.top_k * len(cands)]:  # the ranking's filter, whatever the prescreen's pool
         best.setdefault(h.obj_id, h)  # best first

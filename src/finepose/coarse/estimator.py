@@ -102,7 +102,8 @@ class NearestExemplarEstimator(Estimator):
             return Estimate(target.obj_id, None, failed="the box tier needs a box")
         mask = target.mask if target.mask is not None else segment_in_box(image, target.box)
         hyps = coarse_hypotheses(self.library, image, camera, target.box, obj_ids=[target.obj_id], top_k=1, mask=mask,
-                                 silhouette_weight=self.silhouette_weight, box_search=self.box_search_box_tier)
+                                 silhouette_weight=self.silhouette_weight, box_search=self.box_search_box_tier,
+                                 colour_layout_weight=self.pipeline_options.colour_layout_weight)
         if not hyps:
             return Estimate(target.obj_id, None, failed="no exemplar of this object in the library")
         h = hyps[0]
@@ -148,7 +149,8 @@ class PipelineEstimator(NearestExemplarEstimator):
             return Estimate(target.obj_id, None, failed="the box tier needs a box")
         mask = target.mask if target.mask is not None else segment_in_box(image, target.box)
         hyps = coarse_hypotheses(self.library, image, camera, target.box, obj_ids=[target.obj_id], top_k=self.top_k, mask=mask,
-                                 silhouette_weight=self.silhouette_weight, box_search=self.box_search_box_tier)
+                                 silhouette_weight=self.silhouette_weight, box_search=self.box_search_box_tier,
+                                 colour_layout_weight=self.pipeline_options.colour_layout_weight)
         if not hyps:
             return Estimate(target.obj_id, None, failed="no exemplar of this object in the library")
         # Every hypothesis starts one refinement (each aligned briefly, the best finished); the

@@ -118,6 +118,23 @@ def box_variants(box: Sequence[float], grow: float = 0.25, shrink: float = 0.1) 
     return out
 
 
+def colour_layout_distance(query: np.ndarray, exemplars: np.ndarray, lightness_weight: float = 0.0) -> np.ndarray:
+    """Mean squared Lab difference (Q, E) between colour layouts ``query`` (Q, P, 4) and
+    ``exemplars`` (E, P, 4) (:func:`~finepose.coarse.library.cells_to_lab`: L, a, b and cover per
+    cell) over the cells both cover, each cell weighed by the product of the covers; lightness
+    differences count ``lightness_weight`` as much as the chroma's (the scene's light is not the
+    library's). Pairs that share no covered cell get the largest distance found."""
+    wq, we = query[..., 3], exemplars[..., 3]
+    lw = np.array([lightness_weight, 1.0, 1.0], np.float32)
+    cq, ce = query[..., :3], exemplars[..., :3]
+    # sum_p wq we |cq - ce|^2_lw expanded into three matrix products.
+    num = (wq * (cq ** 2 @ lw)) @ we.T + wq @ (we * (ce ** 2 @ lw)).T - 2.0 * sum(
+        (wq * cq[..., c]) @ (we * ce[..., c]).T * lw[c] for c in range(3))
+    den = wq @ we.T
+    d = np.where(den > 1e-3, np.maximum(num, 0.0) / np.maximum(den, 1e-3), np.nan)
+    return np.nan_to_num(d, nan=np.nanmax(d) if np.isfinite(d).any() else 0.0)
+
+
 def coarse_hypotheses(
     library: Library,
     image: np.ndarray,
@@ -130,6 +147,8 @@ def coarse_hypotheses(
     silhouette_weight: float = 0.0,
     iou_weight: float = 1.5,
     appearance_weight: float = 1.0,
+    colour_layout_weight: float = 1.0,
+    layout_lightness_weight: float = 0.0,
     min_separation_deg: float = 20.0,
     box_search: bool = False,
 ) -> list[Hypothesis]:
@@ -141,7 +160,14 @@ def coarse_hypotheses(
     whitened-HOG LDA score of the grey crop and, with the object's ``mask`` (then the crop is cut out
     on black, as the exemplars are rendered), ``silhouette_weight`` x the cosine similarity of the
     mask's HOG with the exemplar silhouettes' and ``iou_weight`` x the IoU of the mask with the
-    exemplar silhouettes (32 px square crops). Hypotheses of one object (and, for articulated
+    exemplar silhouettes (32 px square crops) and ``colour_layout_weight`` x the closeness of the
+    masked crop's colour layout to the exemplar's (:func:`colour_layout_distance` of 16 x 16
+    cells, chroma only unless ``layout_lightness_weight``; measured with the true visible masks and
+    the box search, a view within 20 deg of the truth among the best 3 on 538 synthetic LM-O
+    targets apart from the test scenes for 78% without it, 82% with weight 1 (0.7 / 1.5: 81 /
+    81%; lightness at 0.25 / 1 of the chroma: worse), on real LM-O with the box tier's GrabCut masks
+    34% -> 41%: the exemplars' grey HOG and outline do not see which side of an object shows
+    which colour). Hypotheses of one object (and, for articulated
     objects, one configuration) whose rotations lie within
     ``min_separation_deg`` of a better one are left out, so that the few returned cover
     different explanations rather than neighbouring views of one. (Defaults measured on LM-O, box tier with the
@@ -156,7 +182,7 @@ def coarse_hypotheses(
     :func:`box_variants`.)"""
     import cv2
 
-    from finepose.coarse.library import SIL_PX
+    from finepose.coarse.library import SIL_PX, THUMB_PX, cells_to_lab, colour_cells
 
     rolls = library_rolls(library) if rolls_deg is None else tuple(float(r) for r in rolls_deg)
     allowed = np.ones(len(library), bool) if obj_ids is None else np.isin(library.obj_ids, list(obj_ids))
@@ -180,20 +206,41 @@ def coarse_hypotheses(
     boxes = box_variants(box) if box_search else [tuple(float(v) for v in box)]
     # Every roll of every box's crop at once: one HOG stack and one product with the classifiers.
     B, R = len(boxes), len(rolls)
-    turned = np.stack([cv2.warpAffine(square_crop(gray, bx, n), M, (n, n), flags=cv2.INTER_LINEAR) for bx in boxes for M in turns])
+
+    def turned_crops(img: np.ndarray, size: int, rots: Sequence[np.ndarray]) -> np.ndarray:
+        crops = [square_crop(img, bx, size) for bx in boxes]  # each box cropped once, turned per roll
+        return np.stack([cv2.warpAffine(c, M, (size, size), flags=cv2.INTER_LINEAR) for c in crops for M in rots])
+
+    turned = turned_crops(gray, n, turns)
     scores = appearance_weight * zscore((hog_features(turned) @ W.T + b).reshape(B, R, -1))  # (boxes, rolls, exemplars)
     if m8 is not None:
         if silhouette_weight:
-            st = hog_features(np.stack([cv2.warpAffine(square_crop(m8, bx, n), M, (n, n), flags=cv2.INTER_LINEAR)
-                                        for bx in boxes for M in turns]))
+            st = hog_features(turned_crops(m8, n, turns))
             sil = (st / np.maximum(np.linalg.norm(st, axis=1, keepdims=True), 1e-9)) @ S.T
             scores = scores + silhouette_weight * zscore(sil.reshape(B, R, -1))
         if iou_weight:
-            q = np.stack([cv2.warpAffine(square_crop(m8, bx, SIL_PX), M, (SIL_PX, SIL_PX), flags=cv2.INTER_LINEAR) > 127
-                          for bx in boxes for M in turns_s]).reshape(B * R, -1).astype(np.float32)
+            q = (turned_crops(m8, SIL_PX, turns_s) > 127).reshape(B * R, -1).astype(np.float32)
             inter = q @ X.T
             iou = inter / np.maximum(X_area[None] + q.sum(axis=1, keepdims=True) - inter, 1.0)
             scores = scores + iou_weight * zscore(iou.reshape(B, R, -1))
+        # Objects without colours (grey everywhere) have no layout to compare: left at the mean.
+        coloured = np.isin(library.obj_ids[idx], list(library.colors))
+        if colour_layout_weight and image.ndim == 3 and coloured.any():
+            # The cells of each box's crop turned per roll (turning is linear, so cells may be).
+            cells = colour_cells(np.stack([square_crop(image, bx, n) for bx in boxes]), np.stack([square_crop(m8, bx, n) for bx in boxes]))
+            turns_c = [cv2.getRotationMatrix2D(((THUMB_PX - 1) / 2.0, (THUMB_PX - 1) / 2.0), float(r), 1.0) for r in rolls]
+            query = cells_to_lab(np.stack([cv2.warpAffine(c, M, (THUMB_PX, THUMB_PX), flags=cv2.INTER_LINEAR) for c in cells for M in turns_c]))
+            d = colour_layout_distance(query, library.thumbs[idx[coloured]].astype(np.float32), layout_lightness_weight)
+            # Z-scored per object: the layout ranks an object's views, not the objects (a textured
+            # object's layouts differ more from any crop than a plain one's; synthetic YCB, z-scored
+            # over all objects together: identification 0.299 -> 0.274).
+            d = d.reshape(B, R, -1)
+            layout = np.zeros((B, R, len(idx)))
+            cols = np.nonzero(coloured)[0]
+            for o in np.unique(library.obj_ids[idx[cols]]):
+                sel = library.obj_ids[idx[cols]] == o
+                layout[..., cols[sel]] = zscore(-d[..., sel])
+            scores = scores + colour_layout_weight * layout
     out: list[Hypothesis] = []
     cos_sep = np.cos(np.radians(min_separation_deg))
     flat = -scores.ravel()

@@ -24,8 +24,9 @@ from finepose.models.object_model import ObjectModel
 from finepose.render.renderer import Renderer
 
 LIBRARY_FORMAT = "finepose-library"
-LIBRARY_VERSION = 2
+LIBRARY_VERSION = 3
 SIL_PX = 32  # side of the stored exemplar silhouettes (binary, for silhouette IoU)
+THUMB_PX = 16  # side of the stored exemplar colour thumbnails (Lab, for the colour layout)
 HOG_CELL = 8
 HOG_BLOCK = 2
 HOG_BINS = 9
@@ -91,6 +92,8 @@ class Library:
     Arrays are stacked over all exemplars (E of them): ``obj_ids`` (E,), ``azimuth_deg``,
     ``elevation_deg`` (E,), ``hog`` (E, D) appearance HOG, ``hog_sil`` (E, D) silhouette HOG,
     ``silhouettes`` (E, SIL_PX * SIL_PX) uint8 0/1 silhouette in the same square crop,
+    ``thumbs`` (E, THUMB_PX * THUMB_PX, 4) float16 the colour layout in the HOG's square crop
+    (:func:`cells_to_lab`: the object's mean Lab colour per cell and the share of the cell it covers),
     ``lda_w`` (E, D) whitened-HOG LDA weights and ``lda_b`` (E,) biases, ``side_distance`` (E,) the
     silhouette's larger side (px) times the render distance (mm), at focal ``focal_px``: a
     box of side ``s`` px seen with focal ``f`` puts the object at ``side_distance * f / focal_px / s`` mm, ``center_offset`` (E, 2) the projected model origin relative to the silhouette box centre
@@ -108,6 +111,7 @@ class Library:
     hog: np.ndarray
     hog_sil: np.ndarray
     silhouettes: np.ndarray
+    thumbs: np.ndarray
     lda_w: np.ndarray
     lda_b: np.ndarray
     side_distance: np.ndarray
@@ -165,8 +169,8 @@ class Library:
             "names": {str(k): v for k, v in self.names.items()}, "color_objects": sorted(self.colors),
             "joint_names": {str(k): v for k, v in self.joint_names.items()},
         }
-        arrays = {k: getattr(self, k) for k in ("obj_ids", "azimuth_deg", "elevation_deg", "hog", "hog_sil", "silhouettes", "lda_w", "lda_b",
-                                                 "side_distance", "center_offset", "hog_mean")}
+        arrays = {k: getattr(self, k) for k in ("obj_ids", "azimuth_deg", "elevation_deg", "hog", "hog_sil", "silhouettes", "thumbs", "lda_w",
+                                                 "lda_b", "side_distance", "center_offset", "hog_mean")}
         if self.joint_values is not None:
             arrays["joint_values"] = self.joint_values
         for obj_id, g in self.colors.items():
@@ -199,6 +203,7 @@ class Library:
         background = {k: z[f"background_{k}"] for k in ("weights", "means", "covariances") if f"background_{k}" in z}
         return cls(
             obj_ids=z["obj_ids"], azimuth_deg=z["azimuth_deg"], elevation_deg=z["elevation_deg"], hog=z["hog"], hog_sil=z["hog_sil"], silhouettes=z["silhouettes"],
+            thumbs=z["thumbs"],
             lda_w=z["lda_w"], lda_b=z["lda_b"], side_distance=z["side_distance"], center_offset=z["center_offset"], crop_px=int(meta["crop_px"]),
             focal_px=float(meta["focal_px"]), views=meta["views"],
             models_source=meta["models_source"], models_scale=float(meta.get("models_scale", 1.0)), names={int(k): v for k, v in meta["names"].items()}, colors=colors,
@@ -297,6 +302,38 @@ def lab_colors(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(rgb.reshape(-1, 1, 3).astype(np.uint8), cv2.COLOR_RGB2LAB).reshape(-1, 3).astype(np.float64)
 
 
+def colour_cells(rgb: np.ndarray, mask: np.ndarray, size: int = THUMB_PX) -> np.ndarray:
+    """Object crops ``rgb`` (N, n, n, 3) uint8 with their ``mask`` (N, n, n) uint8 (0 / 255, or any
+    weights) shrunk to ``size`` x ``size`` cells: (N, size, size, 4) float32, per cell the sum of the
+    masked pixels' RGB (0..1) over the cell's pixels and the share of the cell the mask covers —
+    linear in the pixels, so cells can be turned or resampled before :func:`cells_to_lab`."""
+    import cv2
+
+    m = mask.astype(np.float32) / 255.0
+    weighted = np.concatenate([rgb.astype(np.float32) * (m[..., None] / 255.0), m[..., None]], axis=-1)
+    n = rgb.shape[1]
+    if n % size == 0:  # cell means as sums of strided views (much faster than a reshaped mean)
+        k = n // size
+        return sum(weighted[:, i::k, j::k] for i in range(k) for j in range(k)) / (k * k)
+    return np.stack([cv2.resize(c, (size, size), interpolation=cv2.INTER_AREA) for c in weighted])
+
+
+def cells_to_lab(cells: np.ndarray) -> np.ndarray:
+    """Colour layouts (N, size * size, 4) float32 — per cell the mean Lab colour (L 0..100, a and b
+    about -128..127) of its masked pixels and the share it covers — from :func:`colour_cells`'
+    (N, size, size, 4). Dividing the masked pixels' sum by the cover, not averaging the cut-out
+    crop, keeps the black around the object out of the border cells."""
+    import cv2
+
+    N = len(cells)
+    cover = cells[..., 3]
+    mean = np.clip(cells[..., :3] / np.maximum(cover, 1e-6)[..., None], 0.0, 1.0).astype(np.float32)
+    out = np.empty((N, cover[0].size, 4), np.float32)
+    out[..., :3] = cv2.cvtColor(mean.reshape(-1, 1, 3), cv2.COLOR_RGB2Lab).reshape(N, -1, 3)
+    out[..., 3] = cover.reshape(N, -1)
+    return out
+
+
 def _background_crops(n: int, size: int, seed: int) -> list[np.ndarray]:
     """Grey crops of the photographs bundled with scikit-image: negatives for the LDA statistics."""
     import cv2
@@ -337,7 +374,7 @@ def build_library(
     from finepose.models.articulated import ArticulatedModel
 
     focal = 600.0
-    rows: dict[str, list] = {k: [] for k in ("obj_ids", "az", "el", "hog", "hog_sil", "sil", "size", "offset", "joints")}
+    rows: dict[str, list] = {k: [] for k in ("obj_ids", "az", "el", "hog", "hog_sil", "sil", "thumb", "size", "offset", "joints")}
     colors: dict[int, dict[str, np.ndarray]] = {}
     names: dict[int, str] = {}
     joint_names: dict[int, list[str]] = {}
@@ -376,7 +413,7 @@ def build_library(
     return Library(
         obj_ids=np.array(rows["obj_ids"], np.int32), azimuth_deg=np.array(rows["az"]), elevation_deg=np.array(rows["el"]),
         hog=X.astype(np.float32), hog_sil=np.stack(rows["hog_sil"]).astype(np.float32),
-        silhouettes=np.stack(rows["sil"]).astype(np.uint8), lda_w=W.astype(np.float32),
+        silhouettes=np.stack(rows["sil"]).astype(np.uint8), thumbs=np.stack(rows["thumb"]).astype(np.float16), lda_w=W.astype(np.float32),
         lda_b=b.astype(np.float32), side_distance=np.array(rows["size"]), center_offset=np.array(rows["offset"]), crop_px=crop_px,
         focal_px=focal, views=views, models_source=models_source, models_scale=models_scale, names=names, colors=colors,
         background=bg, hog_mean=mu.astype(np.float32), joint_values=joint_values, joint_names=joint_names,
@@ -404,6 +441,7 @@ def _add_exemplars(renderer: Renderer, cam: Camera, m: ObjectModel, obj_id: int,
         rows["hog"].append(hog_features(square_crop(gray, box, crop_px)))
         rows["hog_sil"].append(hog_features(square_crop(mask.astype(np.uint8) * 255, box, crop_px)))
         rows["sil"].append((square_crop(mask.astype(np.uint8) * 255, box, SIL_PX) > 127).reshape(-1))
+        rows["thumb"].append(cells_to_lab(colour_cells(square_crop(res.rgb, box, crop_px)[None], square_crop(mask.astype(np.uint8) * 255, box, crop_px)[None]))[0])
         side = max(box[2], box[3])
         origin = cam.project(pose.apply(np.zeros((1, 3))))[0]
         centre = np.array([box[0] + box[2] / 2.0, box[1] + box[3] / 2.0])
