@@ -24,6 +24,12 @@ def test_library_round_trip(tmp_path, small_library):
     assert back.object_ids == [1, 5, 9] and len(back) == len(small_library) == 3 * 89
     np.testing.assert_array_equal(back.lda_w, small_library.lda_w)
     assert set(back.colors) == {1, 5, 9} and back.names[5] == "obj_000005"
+    # A file of this format missing one of its arrays: named, not a KeyError from inside NumPy.
+    z = dict(np.load(path, allow_pickle=False))
+    del z["colour_layouts"]
+    np.savez(tmp_path / "partial.npz", **z)
+    with pytest.raises(FineposeError, match="lacks colour_layouts"):
+        Library.load(tmp_path / "partial.npz")
 
 
 def test_library_errors(tmp_path):

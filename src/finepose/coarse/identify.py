@@ -182,7 +182,7 @@ def coarse_hypotheses(
     :func:`box_variants`.)"""
     import cv2
 
-    from finepose.coarse.library import SIL_PX, THUMB_PX, cells_to_lab, colour_cells
+    from finepose.coarse.library import LAYOUT_CELLS, SIL_PX, cells_to_lab, colour_cells
 
     rolls = library_rolls(library) if rolls_deg is None else tuple(float(r) for r in rolls_deg)
     allowed = np.ones(len(library), bool) if obj_ids is None else np.isin(library.obj_ids, list(obj_ids))
@@ -228,9 +228,9 @@ def coarse_hypotheses(
         if colour_layout_weight and image.ndim == 3 and coloured.any():
             # The cells of each box's crop turned per roll (turning is linear, so cells may be).
             cells = colour_cells(np.stack([square_crop(image, bx, n) for bx in boxes]), np.stack([square_crop(m8, bx, n) for bx in boxes]))
-            turns_c = [cv2.getRotationMatrix2D(((THUMB_PX - 1) / 2.0, (THUMB_PX - 1) / 2.0), float(r), 1.0) for r in rolls]
-            query = cells_to_lab(np.stack([cv2.warpAffine(c, M, (THUMB_PX, THUMB_PX), flags=cv2.INTER_LINEAR) for c in cells for M in turns_c]))
-            d = colour_layout_distance(query, library.thumbs[idx[coloured]].astype(np.float32), layout_lightness_weight)
+            turns_c = [cv2.getRotationMatrix2D(((LAYOUT_CELLS - 1) / 2.0, (LAYOUT_CELLS - 1) / 2.0), float(r), 1.0) for r in rolls]
+            query = cells_to_lab(np.stack([cv2.warpAffine(c, M, (LAYOUT_CELLS, LAYOUT_CELLS), flags=cv2.INTER_LINEAR) for c in cells for M in turns_c]))
+            d = colour_layout_distance(query, library.colour_layouts[idx[coloured]].astype(np.float32), layout_lightness_weight)
             # Z-scored per object: the layout ranks an object's views, not the objects (a textured
             # object's layouts differ more from any crop than a plain one's; synthetic YCB, z-scored
             # over all objects together: identification 0.299 -> 0.274).

@@ -24,9 +24,11 @@ from finepose.models.object_model import ObjectModel
 from finepose.render.renderer import Renderer
 
 LIBRARY_FORMAT = "finepose-library"
+_LIBRARY_ARRAYS = ("obj_ids", "azimuth_deg", "elevation_deg", "hog", "hog_sil", "silhouettes", "colour_layouts", "lda_w", "lda_b",
+                   "side_distance", "center_offset", "hog_mean")  # every library file's arrays
 LIBRARY_VERSION = 3
 SIL_PX = 32  # side of the stored exemplar silhouettes (binary, for silhouette IoU)
-THUMB_PX = 16  # side of the stored exemplar colour thumbnails (Lab, for the colour layout)
+LAYOUT_CELLS = 16  # cells per side of the stored exemplar colour layouts (Lab, for the coarse score)
 HOG_CELL = 8
 HOG_BLOCK = 2
 HOG_BINS = 9
@@ -92,7 +94,7 @@ class Library:
     Arrays are stacked over all exemplars (E of them): ``obj_ids`` (E,), ``azimuth_deg``,
     ``elevation_deg`` (E,), ``hog`` (E, D) appearance HOG, ``hog_sil`` (E, D) silhouette HOG,
     ``silhouettes`` (E, SIL_PX * SIL_PX) uint8 0/1 silhouette in the same square crop,
-    ``thumbs`` (E, THUMB_PX * THUMB_PX, 4) float16 the colour layout in the HOG's square crop
+    ``colour_layouts`` (E, LAYOUT_CELLS * LAYOUT_CELLS, 4) float16 the colour layout in the HOG's square crop
     (:func:`cells_to_lab`: the object's mean Lab colour per cell and the share of the cell it covers),
     ``lda_w`` (E, D) whitened-HOG LDA weights and ``lda_b`` (E,) biases, ``side_distance`` (E,) the
     silhouette's larger side (px) times the render distance (mm), at focal ``focal_px``: a
@@ -111,7 +113,7 @@ class Library:
     hog: np.ndarray
     hog_sil: np.ndarray
     silhouettes: np.ndarray
-    thumbs: np.ndarray
+    colour_layouts: np.ndarray
     lda_w: np.ndarray
     lda_b: np.ndarray
     side_distance: np.ndarray
@@ -169,8 +171,7 @@ class Library:
             "names": {str(k): v for k, v in self.names.items()}, "color_objects": sorted(self.colors),
             "joint_names": {str(k): v for k, v in self.joint_names.items()},
         }
-        arrays = {k: getattr(self, k) for k in ("obj_ids", "azimuth_deg", "elevation_deg", "hog", "hog_sil", "silhouettes", "thumbs", "lda_w",
-                                                 "lda_b", "side_distance", "center_offset", "hog_mean")}
+        arrays = {k: getattr(self, k) for k in _LIBRARY_ARRAYS}
         if self.joint_values is not None:
             arrays["joint_values"] = self.joint_values
         for obj_id, g in self.colors.items():
@@ -197,13 +198,16 @@ class Library:
             raise FineposeError(f"{path}: not a finepose library")
         if meta.get("version") != LIBRARY_VERSION:
             raise FineposeError(f"{path}: library format version {meta.get('version')}, this finepose reads {LIBRARY_VERSION}: rebuild it")
+        missing = [k for k in _LIBRARY_ARRAYS if k not in z]
+        if missing:
+            raise FineposeError(f"{path}: the library lacks {', '.join(missing)} (damaged or written by another finepose): rebuild it")
         if len(z["obj_ids"]) == 0:
             raise FineposeError(f"{path}: the library is empty")
         colors = {int(o): {k: z[f"color_{o}_{k}"] for k in ("weights", "means", "covariances")} for o in meta["color_objects"]}
         background = {k: z[f"background_{k}"] for k in ("weights", "means", "covariances") if f"background_{k}" in z}
         return cls(
             obj_ids=z["obj_ids"], azimuth_deg=z["azimuth_deg"], elevation_deg=z["elevation_deg"], hog=z["hog"], hog_sil=z["hog_sil"], silhouettes=z["silhouettes"],
-            thumbs=z["thumbs"],
+            colour_layouts=z["colour_layouts"],
             lda_w=z["lda_w"], lda_b=z["lda_b"], side_distance=z["side_distance"], center_offset=z["center_offset"], crop_px=int(meta["crop_px"]),
             focal_px=float(meta["focal_px"]), views=meta["views"],
             models_source=meta["models_source"], models_scale=float(meta.get("models_scale", 1.0)), names={int(k): v for k, v in meta["names"].items()}, colors=colors,
@@ -302,10 +306,10 @@ def lab_colors(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(rgb.reshape(-1, 1, 3).astype(np.uint8), cv2.COLOR_RGB2LAB).reshape(-1, 3).astype(np.float64)
 
 
-def colour_cells(rgb: np.ndarray, mask: np.ndarray, size: int = THUMB_PX) -> np.ndarray:
+def colour_cells(rgb: np.ndarray, mask: np.ndarray, size: int = LAYOUT_CELLS) -> np.ndarray:
     """Object crops ``rgb`` (N, n, n, 3) uint8 with their ``mask`` (N, n, n) uint8 (0 / 255, or any
-    weights) shrunk to ``size`` x ``size`` cells: (N, size, size, 4) float32, per cell the sum of the
-    masked pixels' RGB (0..1) over the cell's pixels and the share of the cell the mask covers —
+    weights) shrunk to ``size`` x ``size`` cells: (N, size, size, 4) float32, per cell the mean over
+    its pixels of the RGB (0..1) times the mask (0..1) and the share of the cell the mask covers —
     linear in the pixels, so cells can be turned or resampled before :func:`cells_to_lab`."""
     import cv2
 
@@ -374,7 +378,7 @@ def build_library(
     from finepose.models.articulated import ArticulatedModel
 
     focal = 600.0
-    rows: dict[str, list] = {k: [] for k in ("obj_ids", "az", "el", "hog", "hog_sil", "sil", "thumb", "size", "offset", "joints")}
+    rows: dict[str, list] = {k: [] for k in ("obj_ids", "az", "el", "hog", "hog_sil", "sil", "layout", "size", "offset", "joints")}
     colors: dict[int, dict[str, np.ndarray]] = {}
     names: dict[int, str] = {}
     joint_names: dict[int, list[str]] = {}
@@ -413,7 +417,7 @@ def build_library(
     return Library(
         obj_ids=np.array(rows["obj_ids"], np.int32), azimuth_deg=np.array(rows["az"]), elevation_deg=np.array(rows["el"]),
         hog=X.astype(np.float32), hog_sil=np.stack(rows["hog_sil"]).astype(np.float32),
-        silhouettes=np.stack(rows["sil"]).astype(np.uint8), thumbs=np.stack(rows["thumb"]).astype(np.float16), lda_w=W.astype(np.float32),
+        silhouettes=np.stack(rows["sil"]).astype(np.uint8), colour_layouts=np.stack(rows["layout"]).astype(np.float16), lda_w=W.astype(np.float32),
         lda_b=b.astype(np.float32), side_distance=np.array(rows["size"]), center_offset=np.array(rows["offset"]), crop_px=crop_px,
         focal_px=focal, views=views, models_source=models_source, models_scale=models_scale, names=names, colors=colors,
         background=bg, hog_mean=mu.astype(np.float32), joint_values=joint_values, joint_names=joint_names,
@@ -441,7 +445,7 @@ def _add_exemplars(renderer: Renderer, cam: Camera, m: ObjectModel, obj_id: int,
         rows["hog"].append(hog_features(square_crop(gray, box, crop_px)))
         rows["hog_sil"].append(hog_features(square_crop(mask.astype(np.uint8) * 255, box, crop_px)))
         rows["sil"].append((square_crop(mask.astype(np.uint8) * 255, box, SIL_PX) > 127).reshape(-1))
-        rows["thumb"].append(cells_to_lab(colour_cells(square_crop(res.rgb, box, crop_px)[None], square_crop(mask.astype(np.uint8) * 255, box, crop_px)[None]))[0])
+        rows["layout"].append(cells_to_lab(colour_cells(square_crop(res.rgb, box, crop_px)[None], square_crop(mask.astype(np.uint8) * 255, box, crop_px)[None]))[0])
         side = max(box[2], box[3])
         origin = cam.project(pose.apply(np.zeros((1, 3))))[0]
         centre = np.array([box[0] + box[2] / 2.0, box[1] + box[3] / 2.0])
