@@ -128,8 +128,9 @@ def colour_layout_distance(query: np.ndarray, exemplars: np.ndarray, lightness_w
     lw = np.array([lightness_weight, 1.0, 1.0], np.float32)
     cq, ce = query[..., :3], exemplars[..., :3]
     # sum_p wq we |cq - ce|^2_lw expanded into three matrix products.
+    # (Channels of weight 0 — the lightness by default — are left out of the cross term.)
     num = (wq * (cq ** 2 @ lw)) @ we.T + wq @ (we * (ce ** 2 @ lw)).T - 2.0 * sum(
-        (wq * cq[..., c]) @ (we * ce[..., c]).T * lw[c] for c in range(3))
+        (wq * cq[..., c]) @ (we * ce[..., c]).T * lw[c] for c in range(3) if lw[c])
     den = wq @ we.T
     d = np.where(den > 1e-3, np.maximum(num, 0.0) / np.maximum(den, 1e-3), np.nan)
     return np.nan_to_num(d, nan=np.nanmax(d) if np.isfinite(d).any() else 0.0)
@@ -224,22 +225,21 @@ def coarse_hypotheses(
             iou = inter / np.maximum(X_area[None] + q.sum(axis=1, keepdims=True) - inter, 1.0)
             scores = scores + iou_weight * zscore(iou.reshape(B, R, -1))
         # Objects without colours (grey everywhere) have no layout to compare: left at the mean.
-        coloured = np.isin(library.obj_ids[idx], list(library.colors))
+        ids = library.obj_ids[idx]
+        coloured = np.isin(ids, list(library.colors))
         if colour_layout_weight and image.ndim == 3 and coloured.any():
             # The cells of each box's crop turned per roll (turning is linear, so cells may be).
             cells = colour_cells(np.stack([square_crop(image, bx, n) for bx in boxes]), np.stack([square_crop(m8, bx, n) for bx in boxes]))
             turns_c = [cv2.getRotationMatrix2D(((LAYOUT_CELLS - 1) / 2.0, (LAYOUT_CELLS - 1) / 2.0), float(r), 1.0) for r in rolls]
             query = cells_to_lab(np.stack([cv2.warpAffine(c, M, (LAYOUT_CELLS, LAYOUT_CELLS), flags=cv2.INTER_LINEAR) for c in cells for M in turns_c]))
-            d = colour_layout_distance(query, library.colour_layouts[idx[coloured]].astype(np.float32), layout_lightness_weight)
+            d = np.zeros((B, R, len(idx)), np.float32)
+            d[..., coloured] = colour_layout_distance(query, library.colour_layouts[idx[coloured]], layout_lightness_weight).reshape(B, R, -1)
             # Z-scored per object: the layout ranks an object's views, not the objects (a textured
             # object's layouts differ more from any crop than a plain one's; synthetic YCB, z-scored
             # over all objects together: identification 0.299 -> 0.274).
-            d = d.reshape(B, R, -1)
             layout = np.zeros((B, R, len(idx)))
-            cols = np.nonzero(coloured)[0]
-            for o in np.unique(library.obj_ids[idx[cols]]):
-                sel = library.obj_ids[idx[cols]] == o
-                layout[..., cols[sel]] = zscore(-d[..., sel])
+            for o in np.unique(ids[coloured]):
+                layout[..., ids == o] = zscore(-d[..., ids == o])
             scores = scores + colour_layout_weight * layout
     out: list[Hypothesis] = []
     cos_sep = np.cos(np.radians(min_separation_deg))

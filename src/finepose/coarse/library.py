@@ -94,7 +94,8 @@ class Library:
     Arrays are stacked over all exemplars (E of them): ``obj_ids`` (E,), ``azimuth_deg``,
     ``elevation_deg`` (E,), ``hog`` (E, D) appearance HOG, ``hog_sil`` (E, D) silhouette HOG,
     ``silhouettes`` (E, SIL_PX * SIL_PX) uint8 0/1 silhouette in the same square crop,
-    ``colour_layouts`` (E, LAYOUT_CELLS * LAYOUT_CELLS, 4) float16 the colour layout in the HOG's square crop
+    ``colour_layouts`` (E, LAYOUT_CELLS * LAYOUT_CELLS, 4) float32 (float16 values; float16 in the
+    file) the colour layout in the HOG's square crop
     (:func:`cells_to_lab`: the object's mean Lab colour per cell and the share of the cell it covers),
     ``lda_w`` (E, D) whitened-HOG LDA weights and ``lda_b`` (E,) biases, ``side_distance`` (E,) the
     silhouette's larger side (px) times the render distance (mm), at focal ``focal_px``: a
@@ -172,6 +173,7 @@ class Library:
             "joint_names": {str(k): v for k, v in self.joint_names.items()},
         }
         arrays = {k: getattr(self, k) for k in _LIBRARY_ARRAYS}
+        arrays["colour_layouts"] = self.colour_layouts.astype(np.float16)
         if self.joint_values is not None:
             arrays["joint_values"] = self.joint_values
         for obj_id, g in self.colors.items():
@@ -207,7 +209,7 @@ class Library:
         background = {k: z[f"background_{k}"] for k in ("weights", "means", "covariances") if f"background_{k}" in z}
         return cls(
             obj_ids=z["obj_ids"], azimuth_deg=z["azimuth_deg"], elevation_deg=z["elevation_deg"], hog=z["hog"], hog_sil=z["hog_sil"], silhouettes=z["silhouettes"],
-            colour_layouts=z["colour_layouts"],
+            colour_layouts=z["colour_layouts"].astype(np.float32),  # once here, not per query
             lda_w=z["lda_w"], lda_b=z["lda_b"], side_distance=z["side_distance"], center_offset=z["center_offset"], crop_px=int(meta["crop_px"]),
             focal_px=float(meta["focal_px"]), views=meta["views"],
             models_source=meta["models_source"], models_scale=float(meta.get("models_scale", 1.0)), names={int(k): v for k, v in meta["names"].items()}, colors=colors,
@@ -417,7 +419,7 @@ def build_library(
     return Library(
         obj_ids=np.array(rows["obj_ids"], np.int32), azimuth_deg=np.array(rows["az"]), elevation_deg=np.array(rows["el"]),
         hog=X.astype(np.float32), hog_sil=np.stack(rows["hog_sil"]).astype(np.float32),
-        silhouettes=np.stack(rows["sil"]).astype(np.uint8), colour_layouts=np.stack(rows["layout"]).astype(np.float16), lda_w=W.astype(np.float32),
+        silhouettes=np.stack(rows["sil"]).astype(np.uint8), colour_layouts=np.stack(rows["layout"]).astype(np.float16).astype(np.float32), lda_w=W.astype(np.float32),
         lda_b=b.astype(np.float32), side_distance=np.array(rows["size"]), center_offset=np.array(rows["offset"]), crop_px=crop_px,
         focal_px=focal, views=views, models_source=models_source, models_scale=models_scale, names=names, colors=colors,
         background=bg, hog_mean=mu.astype(np.float32), joint_values=joint_values, joint_names=joint_names,
