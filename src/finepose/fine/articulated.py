@@ -351,13 +351,13 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
                     iterations=len(trace), error_trace=trace, extra={"joints": q_final})
 
 
-def _tilt_polish(image, camera, model, best: Estimate, deg: float, rounds: int, short_args: tuple) -> Estimate:
+def _tilt_polish(image, camera, model, best: Estimate, deg: float, rounds: int, short_args: dict) -> Estimate:
     """``best`` turned by +-``deg`` about the camera's x and y axes (through the posed object's
     centre), each realigned for ``rounds`` rounds on the contour alone; among ``best`` and these,
     of those whose silhouette IoU is within 0.003 of the highest, the one whose rendering's shading
     agrees best with the image (a flat part tilted a few degrees keeps its outline but moves its
     colour pattern)."""
-    renderer = short_args[1]
+    renderer = short_args["renderer"]
     q = best.extra["joints"]
 
     def shade(pose, qq):
@@ -368,10 +368,10 @@ def _tilt_polish(image, camera, model, best: Estimate, deg: float, rounds: int, 
     best_shade = shade(best.pose, q)
     # The shape-feature anchors would cost more than the probes themselves and gain nothing here
     # (the turn is small): features "none".
-    args = short_args[:3] + (rounds,) + short_args[4:11] + ("none",) + short_args[12:]
+    args = {**short_args, "rounds": rounds, "features": "none"}
     fits = [best]
     for start in turns_about_camera_axes(best.pose, deg, centre):
-        est = _align(image, camera, model, start, q, *args)
+        est = _align(image, camera, model, start, q, **args)
         if est.ok:
             fits.append(est)
     # The silhouette first (a probe that covers the mask clearly better wins outright), the shading
@@ -509,25 +509,26 @@ def refine_articulated(
         return failed(str(exc))
     if mask is None and not unmasked_features:
         features = "none"
-    args = (ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px, rigid_rounds, t0, outside_falloff, joint_step_deg,
-            features, anchor_weight, cover_mask and mask is not None)
-    short = (ev, renderer, n_points, screen_rounds) + args[4:]  # the same alignment, fewer rounds
+    args = dict(ev=ev, renderer=renderer, n_points=n_points, rounds=rounds, init_uncertainty=init_uncertainty, joints=joints,
+                huber_px=huber_px, rigid_rounds=rigid_rounds, t0=t0, outside_falloff=outside_falloff, joint_step_deg=joint_step_deg,
+                features=features, anchor_weight=anchor_weight, cover=cover_mask and mask is not None)
+    short = {**args, "rounds": screen_rounds}  # the same alignment, fewer rounds
     start = 0
     if len(starts) > 1:
-        screened = [_align(image, camera, model, p, q, *short) for p, q in starts]
+        screened = [_align(image, camera, model, p, q, **short) for p, q in starts]
         order = sorted(range(len(starts)), key=lambda i: -(screened[i].score if screened[i].ok else -1.0))
         best = None
         for i in order[: max(1, finalists)]:
             if not screened[i].ok:
                 continue
             # Finished from the start, not from the screened pose: the prior stays on the start.
-            est = _align(image, camera, model, starts[i][0], starts[i][1], *args)
+            est = _align(image, camera, model, starts[i][0], starts[i][1], **args)
             if est.ok and (best is None or est.score > best.score):
                 best, start = est, i
         if best is None:
             best = screened[order[0]]
     else:
-        best = _align(image, camera, model, init_pose, q0, *args)
+        best = _align(image, camera, model, init_pose, q0, **args)
     pose0, q_start = starts[start]
     if joints and model.joints and best.ok and best.score < restart_below:
         for j in model.joints:
@@ -537,14 +538,13 @@ def refine_articulated(
                 q[j.name] = float(np.clip(q_start[j.name] + sign * step, j.lower, j.upper))
                 if q[j.name] == q_start[j.name]:
                     continue
-                est = _align(image, camera, model, pose0, q, *args)
+                est = _align(image, camera, model, pose0, q, **args)
                 if est.ok and est.score > best.score:
                     best = est
         if mask is not None and rigid_restart_rounds > rigid_rounds and best.score < restart_below:
             # The start again, its joints held for the first rounds: a start turned away from the
             # truth can otherwise be met by bending the joints, which then stay bent.
-            held = args[:7] + (rigid_restart_rounds,) + args[8:]
-            est = _align(image, camera, model, pose0, q_start, *held)
+            est = _align(image, camera, model, pose0, q_start, **{**args, "rigid_rounds": rigid_restart_rounds})
             if est.ok and est.score > best.score:
                 best = est
     if mask is not None and tilt_polish_deg > 0 and best.ok:
@@ -556,8 +556,7 @@ def refine_articulated(
             obs = segment_object(image, camera, posed, best.pose, renderer, bx, **SEGMENTATION)
             renderer.forget(posed)
             ev2 = gather_evidence(obs, bx, n_points, occluders)
-            again = _align(image, camera, model, best.pose, best.extra["joints"], ev2, renderer, n_points, rounds,
-                           init_uncertainty, joints, huber_px, 0, t0, outside_falloff, joint_step_deg, features, anchor_weight)
+            again = _align(image, camera, model, best.pose, best.extra["joints"], **{**args, "ev": ev2, "rigid_rounds": 0, "cover": False})
             if again.ok:
                 best = again
         except FineposeError:
