@@ -56,7 +56,7 @@ class PipelineOptions:
             always ends within 6 deg, from one further off rarely, and the exemplars' HOG ranks a
             view within 20 deg of the truth among its best 3 for 50% of the synthetic LM-O targets
             that have a proposal; the prescreen of 5 for 54%, of 8 for 56% (6 starts by the coarse
-            score alone: 58%, at twice the refinement time). Full tier: see the README.
+            score alone: 58%, at twice the refinement time). Full tier: see docs/measurements.md.
         prescreen_gradient_weight: see ``prescreen`` (of 8 hypotheses, weight 1: 55.6% as above,
             2: 56.2%).
         choice_gradient_weight: with two or more candidates in a proposal, each is rendered at its
@@ -73,7 +73,7 @@ class PipelineOptions:
         box_search: the coarse hypotheses are sought in the proposal's box and in boxes with one
             side moved out or in (:func:`~finepose.coarse.identify.box_variants`): a proposal's
             mask often misses a hidden part of the object or takes in a bit of a neighbour, and
-            the exemplars fill the whole object's box. Full tier: see the README (synthetic
+            the exemplars fill the whole object's box. Full tier: see docs/measurements.md (synthetic
             LM-O AR_MSPD 0.555 -> 0.641, real 0.124 -> 0.133).
         colour_layout_weight: weight of the colour layout in the coarse score
             (:func:`~finepose.coarse.identify.coarse_hypotheses`: which side of the object shows
