@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from finepose.data.bop import BopDataset
-from finepose.evaluate.bench import _target_rng, perturb_pose, select_jobs
+from finepose.evaluate.bench import perturb_pose, select_jobs, target_rng
 from finepose.evaluate.metrics import contour_re_rmse
 from finepose.fine.ensemble import SOURCES
 from finepose.fine.evidence import gather_evidence
@@ -88,7 +88,7 @@ def main() -> None:
         seen = np.logical_or.reduce(list(masks.values()))
         for g in (im.gt[i] for i in job.gt_ids):
             model = proxies[g.obj_id]
-            rng = _target_rng(args.seed, im.scene_id, im.im_id, g.gt_id)
+            rng = target_rng(args.seed, im.scene_id, im.im_id, g.gt_id)
             start = perturb_pose(g.pose, models[g.obj_id].diameter_mm, rng, 15.0, 0.1, 0.05)
             try:
                 ev = gather_evidence(masks[g.gt_id], tuple(g.bbox_visib) if g.bbox_visib else None, N_POINTS, seen & ~masks[g.gt_id])

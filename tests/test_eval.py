@@ -10,7 +10,7 @@ from finepose import FineposeError
 from finepose.data.bop import read_results_csv
 from finepose.estimate import Estimate
 from finepose.evaluate import metrics as M
-from finepose.evaluate.bench import EvalConfig, perturb_pose, run_eval, select_jobs, _target_rng
+from finepose.evaluate.bench import EvalConfig, perturb_pose, run_eval, select_jobs, target_rng
 from finepose.evaluate.estimators import Estimator, register_estimator
 from finepose.evaluate.report import write_outputs
 from finepose.geometry import Pose
@@ -111,7 +111,7 @@ def test_init_on_lmo_by_hand(lmo_dataset, lmo_models):
         im = lmo_dataset.image(row["scene_id"], row["im_id"])
         g = im.gt[row["gt_id"]]
         model = lmo_models[g.obj_id]
-        init = perturb_pose(g.pose, model.diameter_mm, _target_rng(3, im.scene_id, im.im_id, g.gt_id), 15, 0.1, 0.05)
+        init = perturb_pose(g.pose, model.diameter_mm, target_rng(3, im.scene_id, im.im_id, g.gt_id), 15, 0.1, 0.05)
         np.testing.assert_allclose(row["est_t"], init.t)
         v = model.vertices.astype(float)
         e, t = init.apply(v), g.pose.apply(v)

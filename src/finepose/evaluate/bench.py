@@ -106,7 +106,9 @@ def perturb_pose(gt: Pose, diameter_mm: float, rng: np.random.Generator, rot_deg
     return Pose(R, t)
 
 
-def _target_rng(seed: int, scene_id: int, im_id: int, gt_id: int) -> np.random.Generator:
+def target_rng(seed: int, scene_id: int, im_id: int, gt_id: int) -> np.random.Generator:
+    """The random generator of one target's refine-tier start (:func:`perturb_pose`): the same
+    start for a target whatever else the run holds."""
     return np.random.default_rng([seed, scene_id, im_id, gt_id])
 
 
@@ -301,7 +303,7 @@ def run_image(job: ImageJob, cfg: EvalConfig) -> dict[str, Any]:
                 box = g.bbox_visib
                 init = init_joints = None
                 if cfg.tier == "refine":
-                    rng = _target_rng(cfg.seed, im.scene_id, im.im_id, g.gt_id)
+                    rng = target_rng(cfg.seed, im.scene_id, im.im_id, g.gt_id)
                     init = perturb_pose(g.pose, model.diameter_mm, rng, cfg.init_rot_deg, cfg.init_trans_frac, cfg.init_depth_frac)
                     if "joints" in g.extra and hasattr(model, "perturbed_q"):
                         init_joints = model.perturbed_q(g.extra["joints"], rng, cfg.init_joint_deg)
