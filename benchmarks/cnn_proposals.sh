@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# CNN region proposals (issue 7): the data, training runs and scores reported in the README and docs/measurements.md.
-# Every step is a finepose command; run from the repository root (takes about 2.5 hours on 2 CPU
-# cores). The earlier SGD runs (docs/measurements.md: "SGD" rows) are this script's version before the AdamW
-# commit in git history.
+# CNN region proposals (issue 7): the data, training runs and scores reported in the README and
+# docs/measurements.md. Every step is a finepose command; run from the repository root (takes
+# about 2.5 hours on 2 CPU cores). The earlier SGD runs (docs/measurements.md: "SGD" rows) are
+# this script's version before the AdamW commit in git history.
 set -euo pipefail
 F=".venv/bin/finepose"
 D=${CNN_WORK:-/tmp}

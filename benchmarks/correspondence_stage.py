@@ -25,13 +25,13 @@ from pathlib import Path
 import numpy as np
 
 from finepose.data.bop import BopDataset
+from finepose.errors import FineposeError
 from finepose.evaluate.bench import perturb_pose, select_jobs, target_rng
-from finepose.evaluate.metrics import contour_re_rmse
 from finepose.fine.ensemble import SOURCES
 from finepose.fine.evidence import gather_evidence
-from finepose.fine.refine import feature_anchors
+from finepose.fine.refine import evidence_re_rmse, feature_anchors
 from finepose.geometry.pose import Pose
-from finepose.render.contour import model_contour, pixel_values
+from finepose.render.contour import model_contour
 from finepose.render.renderer import default_renderer
 
 N_POINTS = 120  # refine's default
@@ -60,11 +60,7 @@ def pose_from_anchors(anchors, camera, start: Pose) -> Pose | None:
 
 def contour_error(renderer, camera, model, pose: Pose, ev) -> tuple[float, float]:
     """RE and RMSE of the model's contour at ``pose`` against the observed one, as ``refine`` reports them."""
-    c = model_contour(renderer, camera, model, pose, N_POINTS)
-    seen = ~c.occluded
-    if ev.hidden is not None:
-        seen &= ~pixel_values(ev.hidden, c.points)
-    return contour_re_rmse(c.points, ev.sampled.points[~ev.sampled.occluded], seen)
+    return evidence_re_rmse(model_contour(renderer, camera, model, pose, N_POINTS), ev)
 
 
 def main() -> None:
@@ -85,6 +81,8 @@ def main() -> None:
     for job in jobs:
         im = ds.image(job.scene_id, job.im_id)
         masks = {g.gt_id: im.read_mask(g.gt_id, visible=True) for g in im.gt}
+        if any(m is None for m in masks.values()):
+            raise SystemExit(f"{im.scene_dir}: the oracle masks need mask_visib/ (run: finepose bop gt-masks {args.dataset})")
         seen = np.logical_or.reduce(list(masks.values()))
         for g in (im.gt[i] for i in job.gt_ids):
             model = proxies[g.obj_id]
@@ -92,7 +90,7 @@ def main() -> None:
             start = perturb_pose(g.pose, models[g.obj_id].diameter_mm, rng, 15.0, 0.1, 0.05)
             try:
                 ev = gather_evidence(masks[g.gt_id], tuple(g.bbox_visib) if g.bbox_visib else None, N_POINTS, seen & ~masks[g.gt_id])
-            except Exception as exc:  # a mask too small to align: refine fails on it too
+            except FineposeError as exc:  # a mask too small to align: refine fails on it too
                 rows.append({"scene_id": im.scene_id, "im_id": im.im_id, "gt_id": g.gt_id, "obj_id": g.obj_id, "skipped": str(exc)})
                 continue
             row = {"scene_id": im.scene_id, "im_id": im.im_id, "gt_id": g.gt_id, "obj_id": g.obj_id}

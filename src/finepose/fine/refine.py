@@ -22,7 +22,7 @@ from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose, turns_about_camera_axes
 from finepose.geometry.viewpoint import icosphere_directions
 from finepose.models.object_model import ObjectModel
-from finepose.render.contour import contour_from_render, model_contour, pixel_values, tangent_angles
+from finepose.render.contour import Contour, contour_from_render, model_contour, pixel_values, tangent_angles
 from finepose.render.renderer import Renderer, default_renderer
 
 # Weights of the appearance terms when ranking starts (``refine(appearance=True)``), against the fit
@@ -109,6 +109,17 @@ def depth_profile(renderer: Renderer, camera: Camera, model: ObjectModel, pose: 
     if best_iou < min_iou or best_iou <= base + min_gain:
         return pose, base, base
     return best, base, best_iou
+
+
+def evidence_re_rmse(contour: Contour, ev: Evidence) -> tuple[float, float]:
+    """The thesis's RE and RMSE (normalised contour coordinates, :func:`~finepose.evaluate.metrics.contour_re_rmse`)
+    of a model contour against the evidence's sampled outline: the model's points that are seen
+    (neither cut by the image border nor over pixels where other things hide the object) against
+    the observed points not flagged occluded."""
+    seen = ~contour.occluded
+    if ev.hidden is not None:
+        seen &= ~pixel_values(ev.hidden, contour.points)  # the model may lie under occluders there
+    return contour_re_rmse(contour.points, ev.sampled.points[~ev.sampled.occluded], seen)
 
 
 def _fit(renderer, camera, model, pose, ev: Evidence, edges, n_points: int = 120):
@@ -601,12 +612,7 @@ def refine(
         # The refinement explains the image worse than where it started: keep the start.
         info["rejected_refinement_score"] = best_score
         best_pose, best_score, best_contour = init_pose, init_score[0], init_score[3]
-    re = rmse = float("nan")
-    if best_contour is not None:
-        seen = ~best_contour.occluded
-        if ev.hidden is not None:
-            seen &= ~pixel_values(ev.hidden, best_contour.points)  # the model may lie under occluders there
-        re, rmse = contour_re_rmse(best_contour.points, ev.sampled.points[~ev.sampled.occluded], seen)
+    re, rmse = evidence_re_rmse(best_contour, ev) if best_contour is not None else (float("nan"), float("nan"))
     model = full_model
     return Estimate(
         obj_id=model.obj_id, pose=best_pose, score=float(best_score), time_s=time.perf_counter() - t0,

@@ -5,8 +5,8 @@ object can have in this camera that stand out in that ratio; and in each window 
 unaries, contrast-sensitive Potts pairwise term, graph cut, iterated) for the region's mask.
 
 Needs no network and no training images; it works where the objects' colours set them apart from
-their surroundings (measured in docs/measurements.md: well on synthetic scenes, weakly on LM-O's clutter of
-similarly coloured objects).
+their surroundings (measured in docs/measurements.md: well on synthetic scenes, weakly on LM-O's
+clutter of similarly coloured objects).
 """
 
 from __future__ import annotations
