@@ -238,7 +238,9 @@ def test_articulated_refinement_covers_a_mask_hemmed_in_by_objects_behind_it(obj
     start = Pose(truth.R, truth.t * 1.06 + np.array([4.0, -3.0, 0.0]))
     depth_err = {}
     for cover in (True, False):
-        est = refine_articulated(res.rgb, camera, m, start, q, mask=mask, occluders=behind, cover_mask=cover, features="none")
+        # The finish without the prior is left out: this is the cover's effect alone.
+        est = refine_articulated(res.rgb, camera, m, start, q, mask=mask, occluders=behind, cover_mask=cover, features="none",
+                                 free_finish_rounds=0)
         depth_err[cover] = abs(est.pose.t[2] / truth.t[2] - 1.0)
     assert depth_err[True] < 0.005 and depth_err[False] > 0.02
 
@@ -266,6 +268,28 @@ def test_articulated_restart_with_the_joints_held(objects, renderer, camera):
         err[held] = (M.rotation_error_deg(est.pose.R, truth.R), abs(np.degrees(est.extra["joints"]["hinge"] - q["hinge"])), iou)
     assert err[0][1] > 20 and err[0][2] < 0.95
     assert err[3][0] < 8 and err[3][1] < 8 and err[3][2] > 0.99
+
+
+def test_free_finish_takes_the_fit_the_last_degrees_the_prior_held_back(objects, renderer, camera):
+    """The prior on the start (15 deg off, as the refine tier's) pulls the fit towards it along the
+    turns that the flat scissors' outline hardly shows; the last rounds without it (the default
+    ``free_finish_rounds``) take the fit there, covering the mask better."""
+    from finepose.evaluate.bench import perturb_pose
+    from finepose.fine.articulated import refine_articulated, render_articulated
+
+    m = objects["scissors"]
+    rng = np.random.default_rng(5)
+    vp = Viewpoint(float(rng.uniform(0, 360)), float(rng.uniform(20, 80)), float(rng.uniform(-30, 30)), 700.0)
+    truth = viewpoint_to_pose(vp, ray=camera.pixel_rays([[320.0, 240.0]])[0])
+    q = {j.name: float(rng.uniform(0.6 * j.lower, 0.6 * j.upper)) for j in m.joints}
+    res, _ = render_articulated(renderer, camera, m, truth, q, rgb=True)
+    start = perturb_pose(truth, m.diameter_mm, rng, 15.0, 0.1, 0.05)
+    q0 = m.perturbed_q(q, rng, 20.0)
+    held = refine_articulated(res.rgb, camera, m, start, q0, mask=res.mask > 0, free_finish_rounds=0)
+    free = refine_articulated(res.rgb, camera, m, start, q0, mask=res.mask > 0)
+    assert M.rotation_error_deg(held.pose.R, truth.R) > 1.5
+    assert M.rotation_error_deg(free.pose.R, truth.R) < 0.6
+    assert free.score > held.score
 
 
 def test_tilt_polish_turns_a_flat_ruler_by_its_shading(objects, renderer, camera):
