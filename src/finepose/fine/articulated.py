@@ -452,7 +452,7 @@ def refine_articulated(
     off (separate set 0.784 -> 0.768). Synthetic scenes, oracle masks: separate set 0.784 ->
     0.832 (2 / 3 / 6 rounds: 0.808 / 0.832 / 0.808), test scenes 0.803 -> 0.852; with the tilt
     probes realigned for 1 round instead of 2 (the finish refines the chosen one): separate set
-    0.824, test scenes **0.865** (211 of 244, none lost); the probes' saved round pays for about
+    0.824, test scenes **0.865** (211 of 244, none lost); the four rounds the probes save pay for
     the finish's three (median 0.56 and 0.63 s per object in two runs against 0.55 s without the
     finish, same session: at the edge of the 0.6 s aimed at). Each round is a
     bounded least-squares problem solved with its analytic Jacobian (pose on the left, joints
