@@ -444,10 +444,12 @@ def _add_exemplars(renderer: Renderer, cam: Camera, m: ObjectModel, obj_id: int,
             continue
         box = (xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1)
         gray = cv2.cvtColor(res.rgb, cv2.COLOR_RGB2GRAY)
+        m8 = mask.astype(np.uint8) * 255
+        m_crop = square_crop(m8, box, crop_px)  # the silhouette in the HOG's crop: its HOG and its colour layout
         rows["hog"].append(hog_features(square_crop(gray, box, crop_px)))
-        rows["hog_sil"].append(hog_features(square_crop(mask.astype(np.uint8) * 255, box, crop_px)))
-        rows["sil"].append((square_crop(mask.astype(np.uint8) * 255, box, SIL_PX) > 127).reshape(-1))
-        rows["layout"].append(cells_to_lab(colour_cells(square_crop(res.rgb, box, crop_px)[None], square_crop(mask.astype(np.uint8) * 255, box, crop_px)[None]))[0])
+        rows["hog_sil"].append(hog_features(m_crop))
+        rows["sil"].append((square_crop(m8, box, SIL_PX) > 127).reshape(-1))
+        rows["layout"].append(cells_to_lab(colour_cells(square_crop(res.rgb, box, crop_px)[None], m_crop[None]))[0])
         side = max(box[2], box[3])
         origin = cam.project(pose.apply(np.zeros((1, 3))))[0]
         centre = np.array([box[0] + box[2] / 2.0, box[1] + box[3] / 2.0])
