@@ -27,6 +27,7 @@ import numpy as np
 from finepose.data.bop import BopDataset
 from finepose.errors import FineposeError
 from finepose.evaluate.bench import perturb_pose, select_jobs, target_rng
+from finepose.evaluate.metrics import rotation_error_deg
 from finepose.fine.ensemble import SOURCES
 from finepose.fine.evidence import gather_evidence
 from finepose.fine.refine import evidence_re_rmse, feature_anchors
@@ -37,10 +38,6 @@ from finepose.render.renderer import default_renderer
 N_POINTS = 120  # refine's default
 CORRECT_PX = 3.0
 LABELS = {"bhog": "Buffer of HOG", "shape-context": "Shape context", "chamfer": "Chamfer (MF)", "ensemble": "Ensemble"}
-
-
-def rotation_error_deg(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(a @ b.T) - 1) / 2, -1, 1))))
 
 
 def pose_from_anchors(anchors, camera, start: Pose) -> Pose | None:
