@@ -245,29 +245,95 @@ def test_articulated_refinement_covers_a_mask_hemmed_in_by_objects_behind_it(obj
     assert depth_err[True] < 0.005 and depth_err[False] > 0.02
 
 
-def test_articulated_restart_with_the_joints_held(objects, renderer, camera):
-    """A nearly closed laptop (hinge 5 deg), the start turned 15 deg away and 4% too far with the
-    hinge at 0: aligning everything at once opens the lid by ~40 deg to meet the turned outline and
-    stays there (IoU ~0.9); the restart that holds the joints for the first rounds turns the global
-    pose first and ends within a few degrees of the truth."""
+def test_a_joint_starting_at_its_limit_does_not_freeze_the_pose(objects, renderer, camera):
+    """Closed scissors (the pivot at its lower limit), the start 6 deg and 3% off with the pivot at
+    0: the bounded solver truncates any step that runs into a bound, so started on the limit it
+    would not move at all (the error trace constant, the pose 6 deg off); started just inside it,
+    one alignment recovers the pose."""
     from scipy.spatial.transform import Rotation
 
-    from finepose.fine.articulated import refine_articulated, render_articulated, silhouette_iou_articulated
+    from finepose.fine.articulated import refine_articulated, render_articulated
+
+    m = objects["scissors"]
+    truth = viewpoint_to_pose(Viewpoint(30.0, 60.0, 10.0, 600.0), ray=camera.pixel_rays([[330.0, 230.0]])[0])
+    res, _ = render_articulated(renderer, camera, m, truth, {"pivot": 0.0}, rgb=True)
+    axis = np.array([0.3, 0.2, 0.9]) / np.linalg.norm([0.3, 0.2, 0.9])
+    start = Pose(Rotation.from_rotvec(np.radians(6.0) * axis).as_matrix() @ truth.R, truth.t * 1.03 + np.array([5.0, -4.0, 0.0]))
+    est = refine_articulated(res.rgb, camera, m, start, {"pivot": 0.0}, mask=res.mask > 0, restart_below=0.0, escape_deg=0.0,
+                             tilt_polish_deg=0.0, free_finish_rounds=0, features="none")
+    assert M.rotation_error_deg(est.pose.R, truth.R) < 1.5 and np.linalg.norm(est.pose.t - truth.t) < 5.0
+    assert est.error_trace[-1] < 0.5 * est.error_trace[0] and est.score > 0.97
+
+
+def test_a_tight_box_round_a_given_mask_does_not_let_the_silhouette_grow(objects, renderer, camera):
+    """A laptop seen square on, its box drawn tight round its mask (as ``bbox_visib``), the start 5%
+    too near: were the mask's outline along the box's sides flagged as cut by the box (possibly
+    hidden, as for a crop: ``box_cuts_mask``), its straight edges would let the silhouette stay too
+    large (depth ~3% short, IoU < 0.9); a given mask is the whole visible mask, so by default they
+    hold the fit to the true size."""
+    from finepose.fine.articulated import refine_articulated, render_articulated
 
     m = objects["laptop"]
-    q = {"hinge": 0.0909584487874935}
-    truth = viewpoint_to_pose(Viewpoint(118.70341793967317, 51.53714813713617, 0.0, 800.0), ray=camera.pixel_rays([[320.0, 240.0]])[0])
+    q = {"hinge": 1.2}
+    truth = viewpoint_to_pose(Viewpoint(0.0, 30.0, 0.0, 700.0), ray=camera.pixel_rays([[320.0, 240.0]])[0])
     res, _ = render_articulated(renderer, camera, m, truth, q, rgb=True)
     mask = res.mask > 0
-    axis = np.array([0.89697745, 0.05949747, -0.43805422])
-    start = Pose(Rotation.from_rotvec(np.radians(15.0) * axis / np.linalg.norm(axis)).as_matrix() @ truth.R, truth.t * 1.04)
+    ys, xs = np.nonzero(mask)
+    box = (xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1)
+    start = Pose(truth.R, truth.t * 0.95 + np.array([3.0, -2.0, 0.0]))
+    fits = {cuts: refine_articulated(res.rgb, camera, m, start, q, mask=mask, box=box, box_cuts_mask=cuts, features="none")
+            for cuts in (True, False)}
+    depth_err = {cuts: abs(f.pose.t[2] / truth.t[2] - 1.0) for cuts, f in fits.items()}
+    assert depth_err[False] < 0.003 and fits[False].score > 0.99
+    assert depth_err[True] > 0.01 and fits[True].score < fits[False].score
+
+
+def test_centred_start_brings_a_start_clear_of_the_mask_onto_it(objects, renderer, camera):
+    """Scissors, the start shifted by 0.4 and 0.2 of the diameter across the image (silhouette IoU
+    0): the centred start moves the silhouette's centroid onto the mask's (at the object's depth),
+    and among the restarts it is the one that ends at the truth; without it the best fit found
+    is the scissors turned over (IoU just below the true fit's)."""
+    from finepose.fine.articulated import _centred_start, refine_articulated, render_articulated, silhouette_iou_articulated
+
+    m = objects["scissors"]
+    q = {"pivot": 0.3}
+    truth = viewpoint_to_pose(Viewpoint(30.0, 70.0, 10.0, 600.0), ray=camera.pixel_rays([[330.0, 230.0]])[0])
+    res, _ = render_articulated(renderer, camera, m, truth, q, rgb=True)
+    mask = res.mask > 0
+    d = m.diameter_at(q)
+    start = Pose(truth.R, truth.t + np.array([0.4 * d, 0.2 * d, 0.0]))
+    assert silhouette_iou_articulated(renderer, camera, m, start, q, mask) < 0.01
+    centred = _centred_start(renderer, camera, m, start, q, mask, None, 0.3)
+    moved, _ = render_articulated(renderer, camera, m, centred, q)
+    centroid = lambda b: np.array(np.nonzero(b)).mean(axis=1)  # noqa: E731
+    assert np.abs(centroid(moved.mask > 0) - centroid(mask)).max() < 2.0
+    assert _centred_start(renderer, camera, m, truth, q, mask, None, 0.3) is None  # already on the mask
     err = {}
-    for held in (0, 3):
-        est = refine_articulated(res.rgb, camera, m, start, {"hinge": 0.0}, mask=mask, rigid_restart_rounds=held, features="none")
-        iou = silhouette_iou_articulated(renderer, camera, m, est.pose, est.extra["joints"], mask)
-        err[held] = (M.rotation_error_deg(est.pose.R, truth.R), abs(np.degrees(est.extra["joints"]["hinge"] - q["hinge"])), iou)
-    assert err[0][1] > 20 and err[0][2] < 0.95
-    assert err[3][0] < 8 and err[3][1] < 8 and err[3][2] > 0.99
+    for below in (0.0, 0.3):
+        est = refine_articulated(res.rgb, camera, m, start, q, mask=mask, centre_start_below=below, escape_deg=0.0)
+        err[below] = M.rotation_error_deg(est.pose.R, truth.R)
+    assert err[0.3] < 2.0 and err[0.0] > 90.0
+
+
+def test_escape_starts_turn_a_start_out_of_a_wrong_fit(objects, renderer, camera):
+    """Scissors, the start tilted 45 deg about the camera's x axis through their centre: every
+    alignment and restart from it ends about 58 deg off (IoU 0.86); the escape starts (the start
+    turned 25 deg about each camera axis) include one within reach of the truth, and its fit covers
+    the mask better, so it is kept."""
+    from scipy.spatial.transform import Rotation
+
+    from finepose.fine.articulated import refine_articulated, render_articulated
+
+    m = objects["scissors"]
+    q = {"pivot": 0.3}
+    truth = viewpoint_to_pose(Viewpoint(30.0, 60.0, 10.0, 600.0), ray=camera.pixel_rays([[320.0, 240.0]])[0])
+    res, _ = render_articulated(renderer, camera, m, truth, q, rgb=True)
+    centre = truth.R @ m.vertices(q).mean(axis=0) + truth.t
+    dR = Rotation.from_rotvec(np.radians(45.0) * np.array([1.0, 0.0, 0.0])).as_matrix()
+    start = Pose(dR @ truth.R, dR @ (truth.t - centre) + centre)
+    fits = {deg: refine_articulated(res.rgb, camera, m, start, q, mask=res.mask > 0, escape_deg=deg) for deg in (0.0, 25.0)}
+    assert M.rotation_error_deg(fits[0.0].pose.R, truth.R) > 30.0 and fits[0.0].score < 0.9
+    assert M.rotation_error_deg(fits[25.0].pose.R, truth.R) < 2.0 and fits[25.0].score > 0.98
 
 
 def test_free_finish_takes_the_fit_the_last_degrees_the_prior_held_back(objects, renderer, camera):
@@ -338,7 +404,10 @@ def test_link_anchors_keep_a_folded_ruler_from_a_wrong_fold(objects, renderer, c
     res, _ = render_articulated(renderer, camera, m, truth, q, rgb=True)
     init = perturb_pose(truth, m.diameter_at(q), np.random.default_rng(0), 15.0, 0.1, 0.05)
     q0 = m.perturbed_q(q, np.random.default_rng(0))
-    results = {f: refine_articulated(res.rgb, camera, m, init, q0, mask=res.mask > 0, features=f) for f in ("none", "ensemble")}
+    # The centred restart is off: from the start centred on the mask the contour alone finds the
+    # folds too; this is the features' effect on the alignment itself.
+    results = {f: refine_articulated(res.rgb, camera, m, init, q0, mask=res.mask > 0, features=f, centre_start_below=0.0)
+               for f in ("none", "ensemble")}
     errs = {f: max(m.joint_errors(e.extra["joints"], q).values()) for f, e in results.items()}
     # The contour alone folds the end segment the wrong way; the per-link shape features do not.
     assert errs["ensemble"] < 3.0 and errs["none"] > 20.0

@@ -335,7 +335,12 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
                       np.concatenate([hi[:6], np.minimum(hi[6:], base_q + step)]))
         if not (free and nq):
             x0 = x0[:6]
-        x0 = np.clip(x0, bounds[0] + 1e-12, bounds[1] - 1e-12)
+        # Strictly inside the bounds, by 1% of their span: least_squares' trust region method
+        # truncates a step that runs into a bound, so a joint starting at its limit (closed
+        # scissors) holds the whole step, pose included, near zero and the round ends unmoved.
+        span = bounds[1] - bounds[0]
+        inset = 0.01 * np.where(np.isfinite(span), span, 0.0)
+        x0 = np.clip(x0, bounds[0] + inset, bounds[1] - inset)
         sol = least_squares(residuals, x0, jac=jacobian, bounds=bounds, loss="huber", f_scale=huber_px / np.sqrt(len(tgt)), max_nfev=40,
                             x_scale=np.concatenate([[0.05] * 3, [2.0] * 3, [0.1] * (len(x0) - 6)]))
         pose = Pose(*_apply(base_pose, sol.x[:6]))
@@ -381,6 +386,24 @@ def _tilt_polish(image, camera, model, best: Estimate, deg: float, rounds: int, 
                key=lambda f: best_shade if f is best else shade(f.pose, f.extra["joints"]))
 
 
+def _centred_start(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping[str, float],
+                   mask: np.ndarray, hidden: np.ndarray | None, below: float) -> Pose | None:
+    """``pose`` shifted parallel to the image so that its silhouette's centroid lands on ``mask``'s
+    (at the posed vertices' mean depth), or None when its silhouette IoU with the mask is already
+    ``below`` or more (or it projects to nothing)."""
+    res, _, (x0, y0) = render_articulated_window(renderer, camera, model, pose, q, margin_px=1)
+    if window_iou(res, (x0, y0), mask, hidden) >= below:
+        return None
+    sil = res.mask > 0
+    if not sil.any():
+        return None
+    ys, xs = np.nonzero(sil)
+    my, mx = np.nonzero(mask)
+    du, dv = mx.mean() - (xs.mean() + x0), my.mean() - (ys.mean() + y0)
+    z = float((model.vertices(q) @ pose.R.T + pose.t)[:, 2].mean())
+    return Pose(pose.R, pose.t + np.array([du * z / camera.K[0, 0], dv * z / camera.K[1, 1], 0.0]))
+
+
 def refine_articulated(
     image: np.ndarray,
     camera: Camera,
@@ -397,7 +420,6 @@ def refine_articulated(
     joints: bool = True,
     huber_px: float = 2.0,
     rigid_rounds: int = 0,
-    rigid_restart_rounds: int = 3,
     tilt_polish_deg: float = 6.0,
     tilt_polish_rounds: int = 1,
     free_finish_rounds: int = 3,
@@ -413,6 +435,10 @@ def refine_articulated(
     anchor_weight: float = 0.2,
     unmasked_features: bool = False,
     cover_mask: bool = True,
+    centre_start_below: float = 0.3,
+    escape_deg: float = 25.0,
+    escape_below: float = 0.9,
+    box_cuts_mask: bool = False,
 ) -> Estimate:
     """Recover the pose and joint values of an articulated ``model`` in ``image`` from an initial
     pose and configuration (default: every joint at 0 or mid-range).
@@ -425,17 +451,11 @@ def refine_articulated(
     silhouette IoU with the mask is below ``restart_below``, the alignment restarts with each joint
     in turn moved by +-``restart_deg`` (prismatic: 20% of its range) and the best fit is kept
     (30 deg chosen on a separate synthetic set, joints 20 deg off: 15 / 20 / 30 deg gave success
-    0.648 / 0.672 / 0.688). Then (``rigid_restart_rounds`` > ``rigid_rounds``, the fit still below
-    ``restart_below``) once more from the start with the joints held for that many first rounds: a
-    start turned away from the truth can be met by bending the joints, which then stay bent (a
-    nearly closed laptop opened by 40 deg). Measured on synthetic scenes with oracle masks (joints
-    20 deg off): success 0.696 -> 0.720 on a separate set (125 targets), 0.709 -> 0.717 on the test
-    set (244; laptop +2, scissors +1, ruler -1), median 0.52 -> 0.56 s per object; holding the
-    joints for the first 3 rounds of every alignment instead (``rigid_rounds=3``) gave 0.736 on the
-    separate set but 0.684 on the test set. Only with a given ``mask``: against a segmentation's
-    outline it cost (the test scenes without masks: success 0.324 -> 0.320, 0.82 -> 0.98 s per
-    object). ``tilt_polish_deg`` (with a mask; 0: off): the result turned by +-that many degrees
-    about the camera's x and y axes, each realigned for ``tilt_polish_rounds`` rounds on the
+    0.648 / 0.672 / 0.688). A restart from the start with the joints held for its first 3 rounds
+    (stop 25: test scenes 0.709 -> 0.717) was dropped in stop 31: once a joint starting at its
+    limit no longer froze the alignment (the bounds inset in :func:`_align`), it changed nothing
+    on the separate set and one target each way on the test scenes. ``tilt_polish_deg`` (with a mask; 0: off): the result turned by +-that many
+    degrees about the camera's x and y axes, each realigned for ``tilt_polish_rounds`` rounds on the
     contour alone; of the fit and these, among those whose silhouette IoU is within 0.003 of the
     highest, the one whose rendering's shading agrees best with the image (:func:`_tilt_polish`:
     flat parts tilted a few degrees keep their outline but not their colour pattern). On the
@@ -485,6 +505,24 @@ def refine_articulated(
 
     ``cover_mask``: with a mask, its outline stretches flagged occluded that the silhouette leaves
     uncovered push it outwards, as :func:`finepose.fine.refine`'s ``cover_mask``.
+
+    ``centre_start_below`` (with a mask; 0: off): among the restarts, when the start's silhouette
+    IoU with the mask is below this, also the start shifted parallel to the image so that its
+    silhouette's centroid lands on the mask's (:func:`_centred_start`; the start's 0.1 translation
+    error can leave a thin part, a ruler segment or a blade, clear of its outline). Synthetic scenes,
+    oracle masks: test scenes 211 -> 215 of 244 (none lost), separate set 103 -> 104 of 125; 0.6:
+    the same on the separate set; as one more screened start instead: 210. ``escape_deg`` (with a
+    mask; 0: off): when the polished fit's IoU is below ``escape_below``, the start turned by
+    +-that many degrees about each camera axis through the object's centre, each aligned; the best,
+    polished, replaces the fit if its IoU is still higher (a start whose outline was met at a wrong
+    tilt or a flipped lid). Test scenes 215 -> 217, separate set 104 -> 107 (15 deg: 217 / 105;
+    35 deg: separate set 104; 15 and 25 deg together: 107; turning the fit instead of the start:
+    no gain; below 0.95: no gain). ``box_cuts_mask``: whether ``box`` may have cut the given
+    ``mask`` (a crop), so that its outline along the box's sides is flagged occluded as without a
+    mask; False (the default): a given mask is the whole visible mask, and a tight box drawn round
+    it (``bbox_visib``) would otherwise flag every straight edge along the image axes, letting the
+    silhouette grow past them (laptops fitted 6% too near, IoU 0.91). Test scenes 217 -> 226 of 244
+    (none lost).
     """
     from finepose.fine.evidence import gather_evidence, segment_object
 
@@ -516,7 +554,10 @@ def refine_articulated(
             posed = model.posed(q0)
             obs = segment_object(image, camera, posed, init_pose, renderer, bx, **SEGMENTATION)
             renderer.forget(posed)
-        ev = gather_evidence(obs, bx, n_points, occluders)
+        # A given mask is the object's whole visible mask: a box drawn round it cannot have cut it,
+        # so its straight stretches along the box's sides are outline, not occlusion (flagged, they
+        # let the silhouette grow past them: laptops fitted 6% too near).
+        ev = gather_evidence(obs, bx if mask is None or box_cuts_mask else None, n_points, occluders)
     except FineposeError as exc:
         return failed(str(exc))
     if mask is None and not unmasked_features:
@@ -553,19 +594,36 @@ def refine_articulated(
                 est = _align(image, camera, model, pose0, q, **args)
                 if est.ok and est.score > best.score:
                     best = est
-        if mask is not None and rigid_restart_rounds > rigid_rounds and best.score < restart_below:
-            # The start again, its joints held for the first rounds: a start turned away from the
-            # truth can otherwise be met by bending the joints, which then stay bent.
-            est = _align(image, camera, model, pose0, q_start, **{**args, "rigid_rounds": rigid_restart_rounds})
-            if est.ok and est.score > best.score:
-                best = est
-    if mask is not None and tilt_polish_deg > 0 and best.ok:
-        best = _tilt_polish(image, camera, model, best, tilt_polish_deg, tilt_polish_rounds, short)
-    if mask is not None and free_finish_rounds > 0 and best.ok:
-        fin = _align(image, camera, model, best.pose, best.extra["joints"],
-                     **{**args, "init_uncertainty": None, "rounds": free_finish_rounds, "features": "none"})
-        if fin.ok and fin.score >= best.score:
-            best = fin
+        if mask is not None and centre_start_below > 0 and best.score < restart_below:
+            centred = _centred_start(renderer, camera, model, pose0, q_start, obs, occluders, centre_start_below)
+            if centred is not None:
+                est = _align(image, camera, model, centred, q_start, **args)
+                if est.ok and est.score > best.score:
+                    best = est
+    def polish(best: Estimate) -> Estimate:
+        if mask is not None and tilt_polish_deg > 0 and best.ok:
+            best = _tilt_polish(image, camera, model, best, tilt_polish_deg, tilt_polish_rounds, short)
+        if mask is not None and free_finish_rounds > 0 and best.ok:
+            fin = _align(image, camera, model, best.pose, best.extra["joints"],
+                         **{**args, "init_uncertainty": None, "rounds": free_finish_rounds, "features": "none"})
+            if fin.ok and fin.score >= best.score:
+                best = fin
+        return best
+
+    best = polish(best)
+    if mask is not None and escape_deg > 0 and best.ok and best.score < escape_below:
+        # The start turned about each camera axis through the object's centre, each aligned; the
+        # best of them, polished, replaces the fit if it still covers the mask better.
+        centre = pose0.R @ model.vertices(q_start).mean(axis=0) + pose0.t
+        cand = None
+        for turned in turns_about_camera_axes(pose0, escape_deg, centre, in_plane=True):
+            est = _align(image, camera, model, turned, q_start, **args)
+            if est.ok and (cand is None or est.score > cand.score):
+                cand = est
+        if cand is not None and cand.score > best.score:
+            cand = polish(cand)
+            if cand.score > best.score:
+                best = cand
     if mask is None and best.ok and segment_rounds > 1:
         # Cut the object out again with the refined silhouette as the seed, and align once more.
         try:

@@ -43,13 +43,15 @@ def rotation_exp(w: np.ndarray) -> np.ndarray:
                      [bxz - a * y, byz + a * x, 1.0 - b * (xx + yy)]])
 
 
-def turns_about_camera_axes(pose: "Pose", angle_deg: float, centre: np.ndarray | None = None) -> list["Pose"]:
+def turns_about_camera_axes(pose: "Pose", angle_deg: float, centre: np.ndarray | None = None,
+                            in_plane: bool = False) -> list["Pose"]:
     """``pose`` turned by +-``angle_deg`` about the camera's x and y axes (in that order: +x, -x,
-    +y, -y) through ``centre`` (camera frame, mm; default the model origin ``pose.t``): the
-    out-of-plane turns, which an outline shows least."""
+    +y, -y; then +z, -z with ``in_plane``) through ``centre`` (camera frame, mm; default the model
+    origin ``pose.t``): the out-of-plane turns, which an outline shows least."""
     c = pose.t if centre is None else np.asarray(centre, dtype=np.float64)
     out = []
-    for axis in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0)):
+    axes = ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0)) + (((0, 0, 1), (0, 0, -1)) if in_plane else ())
+    for axis in axes:
         dR = Rotation.from_rotvec(np.radians(angle_deg) * np.array(axis, float)).as_matrix()
         out.append(Pose(dR @ pose.R, pose.t if centre is None else dR @ (pose.t - c) + c))
     return out
