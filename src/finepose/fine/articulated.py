@@ -452,7 +452,7 @@ def refine_articulated(
     in turn moved by +-``restart_deg`` (prismatic: 20% of its range) and the best fit is kept
     (30 deg chosen on a separate synthetic set, joints 20 deg off: 15 / 20 / 30 deg gave success
     0.648 / 0.672 / 0.688). A restart from the start with the joints held for its first 3 rounds
-    (stop 25: test scenes 0.709 -> 0.717) was dropped in stop 31: once a joint starting at its
+    (stop 25: test scenes 0.709 -> 0.717) was dropped in stop 30: once a joint starting at its
     limit no longer froze the alignment (the bounds inset in :func:`_align`), it changed nothing
     on the separate set and one target each way on the test scenes. ``tilt_polish_deg`` (with a mask; 0: off): the result turned by +-that many
     degrees about the camera's x and y axes, each realigned for ``tilt_polish_rounds`` rounds on the
@@ -522,7 +522,9 @@ def refine_articulated(
     mask; False (the default): a given mask is the whole visible mask, and a tight box drawn round
     it (``bbox_visib``) would otherwise flag every straight edge along the image axes, letting the
     silhouette grow past them (laptops fitted 6% too near, IoU 0.91). Test scenes 217 -> 226 of 244
-    (none lost).
+    (none lost). (The rigid :func:`finepose.fine.refine` keeps flagging them: there the same
+    change moved 26 of the YCB test set's 412 targets each way, within 5 deg & 5 px 378 -> 376,
+    ADD-S 397 -> 396; LM-O 330 -> 332 and 346 -> 345 of 353.)
     """
     from finepose.fine.evidence import gather_evidence, segment_object
 
