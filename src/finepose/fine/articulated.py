@@ -602,6 +602,7 @@ def refine_articulated(
                 est = _align(image, camera, model, centred, q_start, **args)
                 if est.ok and est.score > best.score:
                     best = est
+
     def polish(best: Estimate) -> Estimate:
         if mask is not None and tilt_polish_deg > 0 and best.ok:
             best = _tilt_polish(image, camera, model, best, tilt_polish_deg, tilt_polish_rounds, short)
