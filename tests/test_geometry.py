@@ -207,7 +207,9 @@ def test_turns_about_camera_axes_keep_the_centre():
 
     pose = Pose(rotation_exp(np.array([0.3, -0.2, 0.5])), np.array([20.0, -10.0, 800.0]))
     centre = np.array([35.0, 5.0, 790.0])
-    for turned, axis in zip(turns_about_camera_axes(pose, 6.0, centre), ([1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0])):
+    axes = ([1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1])
+    assert len(turns_about_camera_axes(pose, 6.0, centre)) == 4
+    for turned, axis in zip(turns_about_camera_axes(pose, 6.0, centre, in_plane=True), axes, strict=True):
         dR = turned.R @ pose.R.T
         np.testing.assert_allclose(dR, rotation_exp(np.radians(6.0) * np.array(axis, float)), atol=1e-12)
         # The model point at the centre stays where it was; the default pivot is the model origin.

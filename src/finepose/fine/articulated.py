@@ -452,11 +452,11 @@ def refine_articulated(
     in turn moved by +-``restart_deg`` (prismatic: 20% of its range) and the best fit is kept
     (30 deg chosen on a separate synthetic set, joints 20 deg off: 15 / 20 / 30 deg gave success
     0.648 / 0.672 / 0.688). A restart from the start with the joints held for its first 3 rounds
-    (stop 25: test scenes 0.709 -> 0.717) was dropped in stop 30: once a joint starting at its
+    (stop 26: test scenes 0.709 -> 0.717) was dropped in stop 30: once a joint starting at its
     limit no longer froze the alignment (the bounds inset in :func:`_align`), it changed nothing
-    on the separate set and one target each way on the test scenes. ``tilt_polish_deg`` (with a mask; 0: off): the result turned by +-that many
-    degrees about the camera's x and y axes, each realigned for ``tilt_polish_rounds`` rounds on the
-    contour alone; of the fit and these, among those whose silhouette IoU is within 0.003 of the
+    on the separate set and one target each way on the test scenes. ``tilt_polish_deg`` (with a
+    mask; 0: off): the result turned by +-that many degrees about the camera's x and y axes, each
+    realigned for ``tilt_polish_rounds`` rounds on the contour alone; of the fit and these, among those whose silhouette IoU is within 0.003 of the
     highest, the one whose rendering's shading agrees best with the image (:func:`_tilt_polish`:
     flat parts tilted a few degrees keep their outline but not their colour pattern). On the
     synthetic scenes with oracle masks: separate set 0.728 -> 0.800, test scenes 0.725 -> 0.799

@@ -47,7 +47,7 @@ def turns_about_camera_axes(pose: "Pose", angle_deg: float, centre: np.ndarray |
                             in_plane: bool = False) -> list["Pose"]:
     """``pose`` turned by +-``angle_deg`` about the camera's x and y axes (in that order: +x, -x,
     +y, -y; then +z, -z with ``in_plane``) through ``centre`` (camera frame, mm; default the model
-    origin ``pose.t``): the out-of-plane turns, which an outline shows least."""
+    origin ``pose.t``). The x and y turns are the out-of-plane ones, which an outline shows least."""
     c = pose.t if centre is None else np.asarray(centre, dtype=np.float64)
     out = []
     axes = ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0)) + (((0, 0, 1), (0, 0, -1)) if in_plane else ())
