@@ -320,17 +320,14 @@ def test_escape_starts_turn_a_start_out_of_a_wrong_fit(objects, renderer, camera
     alignment and restart from it ends about 58 deg off (IoU 0.86); the escape starts (the start
     turned 25 deg about each camera axis) include one within reach of the truth, and its fit covers
     the mask better, so it is kept."""
-    from scipy.spatial.transform import Rotation
-
-    from finepose.fine.articulated import refine_articulated, render_articulated
+    from finepose.fine.articulated import _posed_centre, refine_articulated, render_articulated
+    from finepose.geometry.pose import turns_about_camera_axes
 
     m = objects["scissors"]
     q = {"pivot": 0.3}
     truth = viewpoint_to_pose(Viewpoint(30.0, 60.0, 10.0, 600.0), ray=camera.pixel_rays([[320.0, 240.0]])[0])
     res, _ = render_articulated(renderer, camera, m, truth, q, rgb=True)
-    centre = truth.R @ m.vertices(q).mean(axis=0) + truth.t
-    dR = Rotation.from_rotvec(np.radians(45.0) * np.array([1.0, 0.0, 0.0])).as_matrix()
-    start = Pose(dR @ truth.R, dR @ (truth.t - centre) + centre)
+    start = turns_about_camera_axes(truth, 45.0, _posed_centre(m, truth, q))[0]  # +45 deg about x
     fits = {deg: refine_articulated(res.rgb, camera, m, start, q, mask=res.mask > 0, escape_deg=deg) for deg in (0.0, 25.0)}
     assert M.rotation_error_deg(fits[0.0].pose.R, truth.R) > 30.0 and fits[0.0].score < 0.9
     assert M.rotation_error_deg(fits[25.0].pose.R, truth.R) < 2.0 and fits[25.0].score > 0.98

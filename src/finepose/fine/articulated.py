@@ -356,6 +356,11 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
                     iterations=len(trace), error_trace=trace, extra={"joints": q_final})
 
 
+def _posed_centre(model: ArticulatedModel, pose: Pose, q: Mapping[str, float]) -> np.ndarray:
+    """The mean of the model's vertices at joint values ``q``, posed: (3,) camera frame, mm."""
+    return pose.R @ model.vertices(q).mean(axis=0) + pose.t
+
+
 def _tilt_polish(image, camera, model, best: Estimate, deg: float, rounds: int, short_args: dict) -> Estimate:
     """``best`` turned by +-``deg`` about the camera's x and y axes (through the posed object's
     centre), each realigned for ``rounds`` rounds on the contour alone; among ``best`` and these,
@@ -369,7 +374,7 @@ def _tilt_polish(image, camera, model, best: Estimate, deg: float, rounds: int, 
         res, _, offset = render_articulated_window(renderer, camera, model, pose, qq, margin_px=4, rgb=True)
         return render_shading_agreement(res, offset, image)
 
-    centre = best.pose.R @ model.vertices(q).mean(axis=0) + best.pose.t
+    centre = _posed_centre(model, best.pose, q)
     best_shade = shade(best.pose, q)
     # The shape-feature anchors would cost more than the probes themselves and gain nothing here
     # (the turn is small): features "none".
@@ -400,7 +405,7 @@ def _centred_start(renderer: Renderer, camera: Camera, model: ArticulatedModel, 
     ys, xs = np.nonzero(sil)
     my, mx = np.nonzero(mask)
     du, dv = mx.mean() - (xs.mean() + x0), my.mean() - (ys.mean() + y0)
-    z = float((model.vertices(q) @ pose.R.T + pose.t)[:, 2].mean())
+    z = float(_posed_centre(model, pose, q)[2])
     return Pose(pose.R, pose.t + np.array([du * z / camera.K[0, 0], dv * z / camera.K[1, 1], 0.0]))
 
 
@@ -617,7 +622,7 @@ def refine_articulated(
     if mask is not None and escape_deg > 0 and best.ok and best.score < escape_below:
         # The start turned about each camera axis through the object's centre, each aligned; the
         # best of them, polished, replaces the fit if it still covers the mask better.
-        centre = pose0.R @ model.vertices(q_start).mean(axis=0) + pose0.t
+        centre = _posed_centre(model, pose0, q_start)
         cand = None
         for turned in turns_about_camera_axes(pose0, escape_deg, centre, in_plane=True):
             est = _align(image, camera, model, turned, q_start, **args)
