@@ -350,8 +350,9 @@ def test_free_finish_takes_the_fit_the_last_degrees_the_prior_held_back(objects,
     q0 = m.perturbed_q(q, rng, 20.0)
     held = refine_articulated(res.rgb, camera, m, start, q0, mask=res.mask > 0, free_finish_rounds=0)
     free = refine_articulated(res.rgb, camera, m, start, q0, mask=res.mask > 0)
-    assert M.rotation_error_deg(held.pose.R, truth.R) > 1.5
-    assert M.rotation_error_deg(free.pose.R, truth.R) < 0.6
+    # 1.2 and 0.5 deg (2.6 and 0.6 deg aligning the outer outline alone, before the finger loops)
+    assert M.rotation_error_deg(held.pose.R, truth.R) > 1.0
+    assert M.rotation_error_deg(free.pose.R, truth.R) < 0.7
     assert free.score > held.score
 
 
@@ -510,3 +511,122 @@ def test_windowed_render_matches_the_full_frame(objects, renderer, camera):
         c = articulated_contour(renderer, camera, m, truth, q)
         edge = cKDTree(_outer_boundary(sil, "test") + 0.5)
         assert (~c.outside).sum() > 50 and edge.query(c.points)[0].max() < 1.0
+
+
+def test_contour_with_holes_runs_round_the_finger_loops(objects, renderer, camera):
+    """Scissors seen from above: with ``holes`` the contour also runs round the silhouette's holes
+    (the two finger loops and the gap between the blades), at the outer contour's spacing; each
+    hole point lies on the frame's hole boundary and its link-frame point, posed with its link,
+    projects back onto it."""
+    from scipy.spatial import cKDTree
+
+    from finepose.fine.articulated import _model_points, articulated_contour, render_articulated
+    from finepose.render.contour import _outer_boundary, closed_length, hole_boundaries
+
+    m = objects["scissors"]
+    q = {"pivot": 0.3}
+    truth = viewpoint_to_pose(Viewpoint(0.0, 60.0, 0.0, 400.0), ray=camera.pixel_rays([[320.0, 240.0]])[0])
+    sil = render_articulated(renderer, camera, m, truth, q)[0].mask > 0
+    holes = hole_boundaries(sil)
+    assert len(holes) == 3
+    c = articulated_contour(renderer, camera, m, truth, q, n_points=200, holes=True)
+    plain = articulated_contour(renderer, camera, m, truth, q, n_points=200)
+    assert np.array_equal(np.unique(c.loop), [0, 1, 2, 3]) and len(c.outer().points) == 200
+    np.testing.assert_allclose(c.outer().points, plain.points)
+    spacing = closed_length(_outer_boundary(sil, "test")) / 200
+    inner = c.loop > 0
+    assert abs(inner.sum() - sum(closed_length(h) for h in holes) / spacing) < 2
+    edge = cKDTree(np.vstack(holes) + 0.5)
+    assert edge.query(c.points[inner])[0].max() < 1.0
+    X, _ = _model_points(m, m.q_vector(q), c.link[inner], c.p_link[inner], False)
+    back = camera.project(truth.apply(X))
+    assert np.median(np.linalg.norm(back - c.points[inner], axis=1)) < 0.5
+
+
+def test_model_holes_pair_with_the_observed_holes_they_overlie():
+    """Each model hole pairs with the nearest observed hole of about its size; one far off or of
+    another size pairs with none, and no observed hole takes two."""
+    from finepose.fine.articulated import LinkContour, _MoreOutline, _pair_holes
+    from finepose.render.contour import Contour
+
+    def ring(cx, cy, r, n=24):
+        a = -np.linspace(0, 2 * np.pi, n, endpoint=False)  # negative signed area, as holes run
+        return np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a)])
+
+    observed = [ring(100, 100, 10), ring(140, 100, 10), ring(300, 300, 10)]
+    pts = np.vstack(observed)
+    loop = np.repeat(np.arange(3), 24)
+    flat = Contour(pts, np.zeros(len(pts)), np.zeros(len(pts), bool))
+    holes = _MoreOutline(flat, flat, loop + 1.0, loop + 1.0, 3)
+    # Model holes: near the second, near the first, a twin of the first a little farther, one the
+    # size of the third but 4x its area off, and one with nothing near.
+    model = [ring(142, 101, 10), ring(101, 99, 10.5), ring(103, 101, 10), ring(300, 300, 20), ring(500, 50, 10)]
+    outer = ring(200, 200, 150)[::-1]
+    allp = np.vstack([outer] + model)
+    lp = np.concatenate([np.zeros(24, int)] + [np.full(24, k + 1) for k in range(len(model))])
+    c = LinkContour(allp, np.zeros(len(allp)), np.zeros(len(allp), int), np.zeros((len(allp), 3)), np.zeros(len(allp), bool), lp)
+    np.testing.assert_array_equal(_pair_holes(c, holes), [1, 0, -1, -1, -1])
+
+
+def _along_main_axis(region: np.ndarray) -> tuple[np.ndarray, float]:
+    """Every pixel's signed distance (H, W) px along the main axis of ``region``'s pixels from their
+    mean, and the region's extent along it (px)."""
+    ys, xs = np.nonzero(region)
+    pts = np.column_stack([xs, ys]).astype(float)
+    mu = pts.mean(axis=0)
+    axis = np.linalg.svd(pts - mu, full_matrices=False)[2][0]
+    grid = np.stack(np.meshgrid(np.arange(region.shape[1]), np.arange(region.shape[0])), axis=-1)
+    return (grid - mu) @ axis, float(np.ptp((pts - mu) @ axis))
+
+
+def test_finger_loops_steady_the_fit_where_the_blades_are_hidden(objects, renderer, camera):
+    """Scissors whose blade tips lie under something in front, from three starts (15 deg, 0.1,
+    0.05 off, the joint 20 deg): the finger loops' own outlines (the silhouette's holes) pin the
+    rotation down: 0.7 / 0.2 / 0.4 deg off, silhouette IoU 0.991 to 0.995 (without them 1.2 / 0.7 /
+    1.0 deg, IoU 0.983 to 0.985)."""
+    from finepose.evaluate.bench import perturb_pose
+    from finepose.fine.articulated import refine_articulated, render_articulated
+
+    m = objects["scissors"]
+    q = {"pivot": 0.3}
+    truth = viewpoint_to_pose(Viewpoint(300.0, 50.0, 20.0, 700.0), ray=camera.pixel_rays([[320.0, 240.0]])[0])
+    res, _ = render_articulated(renderer, camera, m, truth, q, rgb=True)
+    sil = res.mask > 0
+    along, span = _along_main_axis(sil)  # along the blades
+    occluder = along > -0.1 * span
+    mask = sil & ~occluder
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        start = perturb_pose(truth, m.diameter_mm, rng, 15.0, 0.1, 0.05)
+        q0 = {"pivot": float(np.clip(0.3 + rng.choice([-1, 1]) * np.radians(20), 0, 0.785))}
+        fit = refine_articulated(res.rgb, camera, m, start, q0, mask=mask, occluders=occluder)
+        assert M.rotation_error_deg(fit.pose.R, truth.R) < 0.9 and abs(fit.extra["joints"]["pivot"] - 0.3) < np.radians(1.0)
+        assert fit.score > 0.988  # 0.991 to 0.995
+
+
+def test_a_piece_cut_off_by_an_occluder_still_pulls(objects, renderer, camera):
+    """A folded ruler with a band in front across its end segment: the mask falls in two, and the
+    piece beyond the band is the only sight of the end segment's tip; aligned with its own outline
+    it sets the second fold (from the largest piece's outline alone it ends 16 and 32 deg off)."""
+    from finepose.evaluate.bench import perturb_pose
+    from finepose.fine.articulated import refine_articulated, render_articulated
+
+    m = objects["ruler"]
+    q = {"fold1": 0.7, "fold2": -1.0}
+    truth = viewpoint_to_pose(Viewpoint(30.0, 50.0, 10.0, 600.0), ray=camera.pixel_rays([[320.0, 240.0]])[0])
+    res, names = render_articulated(renderer, camera, m, truth, q, rgb=True)
+    along, span = _along_main_axis(res.mask == len(names))  # the end segment
+    band = np.abs(along) < 0.15 * span
+    mask = (res.mask > 0) & ~band
+    import cv2
+
+    assert cv2.connectedComponents(mask.astype(np.uint8))[0] == 3  # background and two pieces
+    for seed in (0, 1):
+        rng = np.random.default_rng(seed)
+        start = perturb_pose(truth, m.diameter_mm, rng, 15.0, 0.1, 0.05)
+        q0 = m.perturbed_q(q, rng, 20.0)
+        fit = refine_articulated(res.rgb, camera, m, start, q0, mask=mask, occluders=band)
+        assert max(m.joint_errors(fit.extra["joints"], q).values()) < 2.0 and M.rotation_error_deg(fit.pose.R, truth.R) < 1.5
+        assert fit.score > 0.98
+    largest_only = refine_articulated(res.rgb, camera, m, start, q0, mask=mask, occluders=band, whole_outline=False)
+    assert max(m.joint_errors(largest_only.extra["joints"], q).values()) > 10.0

@@ -5,8 +5,9 @@ their limits (bounded least squares).
 
 Each round renders every link at the current estimate into one frame (mutual occlusion, the link
 of every silhouette pixel known), takes the silhouette contour with each point's link and
-link-frame 3D point, matches it to the observed contour both ways (oriented nearest points), and
-solves for the update with the correspondences fixed (Huber-robust point-to-line distances, a
+link-frame 3D point (and its holes' outlines, each paired with the mask's hole it overlaps),
+matches it to the observed outline both ways (oriented nearest points; the mask's other pieces
+count too), and solves for the update with the correspondences fixed (Huber-robust point-to-line distances, a
 prior on the initial pose). At the start, the shape features (bhog, shape context, chamfer, as for
 rigid objects) match the whole contours and PROSAC keeps, link by link, the matches one rigid pose
 of that link explains: these anchors guide the first rounds.
@@ -30,13 +31,21 @@ from finepose.geometry.pose import (Pose, rotation_exp, rotation_log, skew, so3_
                                      turns_about_camera_axes)
 from finepose.geometry.projection import backproject
 from finepose.models.articulated import ArticulatedModel
-from finepose.render.contour import _oriented, _outer_boundary, pixel_values, resample_closed, tangent_angles
+from finepose.render.contour import (Contour, _oriented, _outer_boundary, border_flags, closed_length, hole_boundaries,
+                                     other_region_boundaries, pixel_values, resample_closed, tangent_angles)
 from finepose.render.renderer import RenderResult, Renderer, default_renderer, points_window
 
 # The segmentation without a mask: GrabCut with wide seed margins, because the seed silhouette is
 # off in shape too (the links move with their joints). Measured on the synthetic articulated
 # scenes, 30 images: success 0.26, against 0.12 with the CRF segmentation of rigid objects.
 SEGMENTATION = dict(method="grabcut", margins=(0.12, 0.18), iterations=4)
+
+# Holes in a silhouette smaller than this (px) are not aligned: a pixel-wide gap between two links
+# comes and goes with a fraction of a pixel's motion.
+HOLE_MIN_AREA_PX = 16.0
+# Observed hole j's points are matched in a copy of the image plane this far off (px) along x,
+# where only the model hole paired with it lies (:func:`_pair_holes`).
+_HOLE_LIFT_PX = 1e5
 
 
 def render_articulated(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping[str, float],
@@ -74,42 +83,137 @@ def render_articulated_window(renderer: Renderer, camera: Camera, model: Articul
 class LinkContour:
     """The articulated silhouette's contour: ``points`` (N, 2) px, ``tangents`` (N,), ``link`` (N,)
     index into the model's ``links``, ``p_link`` (N, 3) the surface point behind each contour point
-    in its link's frame, ``outside`` (N,) off the image."""
+    in its link's frame, ``outside`` (N,) off the image, ``loop`` (N,) 0 on the outer boundary and
+    ``k`` on the silhouette's ``k``-th hole (points of a loop consecutive, the outer one first)."""
 
     points: np.ndarray
     tangents: np.ndarray
     link: np.ndarray
     p_link: np.ndarray
     outside: np.ndarray
+    loop: np.ndarray
+
+    def outer(self) -> "LinkContour":
+        """The outer boundary alone."""
+        n = int(np.count_nonzero(self.loop == 0))
+        return LinkContour(*(getattr(self, f)[:n] for f in ("points", "tangents", "link", "p_link", "outside", "loop")))
 
 
 def articulated_contour(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping[str, float],
-                        n_points: int = 200) -> LinkContour:
-    """The silhouette contour at (``pose``, ``q``)."""
+                        n_points: int = 200, holes: bool = False) -> LinkContour:
+    """The silhouette contour at (``pose``, ``q``): ``n_points`` along its outer boundary, and with
+    ``holes`` also the boundaries of its holes (:func:`~finepose.render.contour.hole_boundaries`)
+    at the same spacing."""
     res, names, (x0, y0) = render_articulated_window(renderer, camera, model, pose, q)
     sil = res.mask > 0
     if not sil.any():
         raise FineposeError(f"model {model.name}: projects to nothing at this pose")
-    boundary = _oriented(_outer_boundary(sil, f"model {model.name}"))
-    inst = res.mask[boundary[:, 1], boundary[:, 0]] - 1
-    z = res.depth[boundary[:, 1], boundary[:, 0]].astype(np.float64)
-    uv = boundary + np.array([x0 + 0.5, y0 + 0.5])
-    p_model = (backproject(uv, z, camera.K) - pose.t) @ pose.R
+    outer = _oriented(_outer_boundary(sil, f"model {model.name}"))
+    loops = [outer] + (hole_boundaries(sil, HOLE_MIN_AREA_PX) if holes else [])
     T = model.link_transforms(q)
-    link_idx = np.array([model.links.index(names[i]) for i in inst])
-    p_link = np.empty_like(p_model)
-    for k, lk in enumerate(model.links):
-        sel = link_idx == k
-        if sel.any():
-            Ti = np.linalg.inv(T[lk])
-            p_link[sel] = p_model[sel] @ Ti[:3, :3].T + Ti[:3, 3]
-    pts, p3, lf = resample_closed(uv, n_points, p_link, link_idx.astype(np.float64)[:, None])
-    lf = lf[:, 0]
-    # Resampling interpolates between neighbours: a point between two links takes the nearer one's.
-    lf = np.rint(lf).astype(int)
+    Ti = [np.linalg.inv(T[lk]) for lk in model.links]
+    spacing = None
+    parts = []
+    for k, boundary in enumerate(loops):
+        inst = res.mask[boundary[:, 1], boundary[:, 0]] - 1
+        z = res.depth[boundary[:, 1], boundary[:, 0]].astype(np.float64)
+        uv = boundary + np.array([x0 + 0.5, y0 + 0.5])
+        p_model = (backproject(uv, z, camera.K) - pose.t) @ pose.R
+        link_idx = np.array([model.links.index(names[i]) for i in inst])
+        p_link = np.empty_like(p_model)
+        for li in np.unique(link_idx):
+            sel = link_idx == li
+            p_link[sel] = p_model[sel] @ Ti[li][:3, :3].T + Ti[li][:3, 3]
+        n = n_points if k == 0 else max(8, int(round(closed_length(uv) / spacing)))
+        if k == 0:
+            spacing = max(closed_length(uv), 1e-9) / n_points
+        pts, p3, lf = resample_closed(uv, n, p_link, link_idx.astype(np.float64)[:, None])
+        # Resampling interpolates between neighbours: a point between two links takes the nearer one's.
+        parts.append((pts, tangent_angles(pts, 2), np.rint(lf[:, 0]).astype(int), p3, np.full(n, k)))
+    pts, tang, lf, p3, loop = (np.concatenate(a) for a in zip(*parts))
     x, y = pts[:, 0], pts[:, 1]
     outside = (x < 0.5) | (y < 0.5) | (x > camera.width - 0.5) | (y > camera.height - 0.5)
-    return LinkContour(pts, tangent_angles(pts, 2), lf, p3, outside)
+    return LinkContour(pts, tang, lf, p3, outside, loop)
+
+
+@dataclass
+class _MoreOutline:
+    """An observed mask's outline beyond its largest region's outer boundary: the outer boundaries
+    of its other regions (pieces of the object that something in front cuts apart) and the
+    boundaries of the largest region's holes. ``dense`` (a point per pixel of length) and
+    ``sampled`` (at the spacing of the outer sampled contour) hold all of them, a loop's points
+    consecutive; ``dense_label`` and ``sampled_label`` each point's loop: 0 on another region,
+    ``j + 1`` on hole ``j`` (``holes`` of them)."""
+
+    dense: Contour
+    sampled: Contour
+    dense_label: np.ndarray
+    sampled_label: np.ndarray
+    holes: int
+
+
+def _more_outline(ev) -> _MoreOutline | None:
+    """The rest of the evidence's mask outline (:class:`_MoreOutline`), flagged occluded as the
+    outer one is (image border, ``ev.box``, next to things seen in front); None if there is none."""
+    pieces = other_region_boundaries(ev.mask, HOLE_MIN_AREA_PX)
+    holes = hole_boundaries(ev.mask, HOLE_MIN_AREA_PX)
+    if not pieces and not holes:
+        return None
+    labels = [0] * len(pieces) + list(range(1, len(holes) + 1))
+    spacing = closed_length(ev.sampled.points) / len(ev.sampled.points)
+    out = []
+    for per_px in (1.0, spacing):
+        loops = [resample_closed(b + 0.5, max(8, int(round(closed_length(b) / per_px))))[0] for b in pieces + holes]
+        pts = np.vstack(loops)
+        occluded = border_flags(pts, ev.mask.shape, ev.box, 0.6)
+        if ev.hidden is not None:
+            occluded |= pixel_values(ev.hidden, pts)
+        out.append((Contour(pts, np.concatenate([tangent_angles(p, 2) for p in loops]), occluded),
+                    np.repeat(labels, [len(p) for p in loops]).astype(float)))
+    return _MoreOutline(out[0][0], out[1][0], out[0][1], out[1][1], len(holes))
+
+
+def _pair_holes(c: LinkContour, more: _MoreOutline, min_iou: float = 0.5) -> np.ndarray:
+    """For each hole ``k = 1..K`` of the model contour ``c``, the observed hole it is aligned with
+    (``j`` of ``more``'s hole ``j``), or -1: the pairs whose regions overlap with an IoU of ``min_iou`` or
+    more, the most overlapping first, each observed hole in one pair at most. Holes come and go
+    with the pose (a finger loop crossing the other splits both), and a point matched to an
+    unrelated hole's outline pulls the fit off."""
+    import cv2
+
+    n = int(c.loop.max())
+    pair = np.full(n, -1)
+    if n == 0:
+        return pair
+    model = [c.points[c.loop == k + 1] for k in range(n)]
+    seen = [more.dense.points[more.dense_label == j + 1] for j in range(more.holes)]
+    scored = []
+    for k, a in enumerate(model):
+        for j, b in enumerate(seen):
+            lo = np.floor(np.minimum(a.min(axis=0), b.min(axis=0))) - 1
+            hi = np.ceil(np.maximum(a.max(axis=0), b.max(axis=0))) + 1
+            if np.any(np.maximum(a.min(axis=0), b.min(axis=0)) > np.minimum(a.max(axis=0), b.max(axis=0))):
+                continue  # boxes apart
+            w, h = (hi - lo).astype(int)
+            ra, rb = np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8)
+            cv2.fillPoly(ra, [np.rint(a - lo - 0.5).astype(np.int32)], 1)
+            cv2.fillPoly(rb, [np.rint(b - lo - 0.5).astype(np.int32)], 1)
+            inter, union = np.count_nonzero(ra & rb), np.count_nonzero(ra | rb)
+            if union and inter / union >= min_iou:
+                scored.append((inter / union, k, j))
+    taken = set()
+    for _, k, j in sorted(scored, reverse=True):
+        if pair[k] < 0 and j not in taken:
+            pair[k] = j
+            taken.add(j)
+    return pair
+
+
+def _joined(a: Contour, b: Contour | None) -> Contour:
+    """The points of ``a`` and then ``b``'s (image contours)."""
+    if b is None:
+        return a
+    return Contour(np.vstack([a.points, b.points]), np.concatenate([a.tangents, b.tangents]), np.concatenate([a.occluded, b.occluded]))
 
 
 def _project(camera: Camera, R: np.ndarray, t: np.ndarray, model: ArticulatedModel, q: np.ndarray, link: np.ndarray,
@@ -242,15 +346,23 @@ def _round_problem(camera: Camera, model: ArticulatedModel, base_pose: Pose, fix
 
 def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px,
            rigid_rounds, t0, outside_falloff: float = 2.0, joint_step_deg: float | None = 10.0, features: str = "none",
-           anchor_weight: float = 0.2, cover: bool = False) -> Estimate:
-    """One alignment from (``init_pose``, ``q0``) on the evidence ``ev`` (see :func:`refine_articulated`)."""
+           anchor_weight: float = 0.2, cover: bool = False, more: _MoreOutline | None = None) -> Estimate:
+    """One alignment from (``init_pose``, ``q0``) on the evidence ``ev`` (see :func:`refine_articulated`);
+    ``more``: the rest of the mask's outline (:func:`_more_outline`): its other regions matched like
+    its outer boundary, its holes with the silhouette's holes paired with them."""
     import cv2
 
     from finepose.fine.lm_icp import ImageEvidence
 
     box = ev.box
-    dense = ImageEvidence.from_contour(ev.dense)
-    flagged = ev.sampled.occluded
+    # Each observed outline point's label: 0 on a region's outer boundary, j + 1 on hole j.
+    dense_c, sampled = _joined(ev.dense, more and more.dense), _joined(ev.sampled, more and more.sampled)
+    d_lab = np.concatenate([np.zeros(len(ev.dense.points)), more.dense_label if more else []])
+    s_lab = np.concatenate([np.zeros(len(ev.sampled.points)), more.sampled_label if more else []])
+    holes = more is not None and more.holes > 0
+    lift = np.array([_HOLE_LIFT_PX, 0.0])
+    dense = ImageEvidence.from_contour(Contour(dense_c.points + d_lab[:, None] * lift, dense_c.tangents, dense_c.occluded))
+    flagged = sampled.occluded
 
     nq = len(model.joints)
     lo = np.concatenate([np.full(6, -np.inf), [j.lower for j in model.joints]])
@@ -268,32 +380,40 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
     for rnd in range(rounds):
         free = joints and rnd >= rigid_rounds
         try:
-            c = articulated_contour(renderer, camera, model, pose, model.q_dict(qv), n_points)
+            c = articulated_contour(renderer, camera, model, pose, model.q_dict(qv), n_points, holes=holes)
         except FineposeError:
             break
         if rnd == 0 and features != "none":
-            anchors = link_anchors(camera, model, pose, model.q_dict(qv), c, ev, features)
+            anchors = link_anchors(camera, model, pose, model.q_dict(qv), c.outer(), ev, features)
         span = max(np.ptp(c.points[:, 0]), np.ptp(c.points[:, 1]))
         gate = max(10.0, 0.25 * span)
         # Model -> image: each model contour point to its oriented nearest observed point.
         ok_m = ~c.outside
         if ev.hidden is not None:
             ok_m &= ~pixel_values(ev.hidden, c.points)  # may lie under something in front
-        mi, _ = dense.match(c.points[ok_m], c.tangents[ok_m], gate)
+        # A model hole is matched only to the observed hole paired with it; an unpaired one (label -1)
+        # to nothing.
+        m_lab = np.zeros(len(c.points))
+        if holes and c.loop.max() > 0:
+            pair = _pair_holes(c, more)[c.loop[c.loop > 0] - 1]
+            m_lab[c.loop > 0] = np.where(pair >= 0, pair + 1.0, -1.0)
+        ok_m &= m_lab >= 0
+        c_lifted = c.points + m_lab[:, None] * lift
+        mi, _ = dense.match(c_lifted[ok_m], c.tangents[ok_m], gate)
         m_sel = np.nonzero(ok_m)[0][mi >= 0]
-        m_tgt = dense.points[mi[mi >= 0]]
+        m_tgt = dense_c.points[mi[mi >= 0]]
         m_nrm = dense.normals[mi[mi >= 0]]
         # Image -> model: each observed point to its nearest model contour point; with ``cover``
         # also the flagged ones outside the silhouette, which may only push it outwards (as in
         # lm_icp: the object may go on under an occluder, not end short of its visible pixels).
         use = ~flagged
         if cover and flagged.any():
-            poly = c.points.astype(np.float32).reshape(-1, 1, 2)
-            fl = np.nonzero(flagged)[0]
-            use[fl] = [cv2.pointPolygonTest(poly, (float(x), float(y)), False) < 0 for x, y in ev.sampled.points[fl]]
-        img_pts, img_ang = ev.sampled.points[use], ev.sampled.tangents[use]
-        tree = cKDTree(np.column_stack([c.points, 8.0 * np.cos(c.tangents), 8.0 * np.sin(c.tangents)]))
-        dd, jj = tree.query(np.column_stack([img_pts, 8.0 * np.cos(img_ang), 8.0 * np.sin(img_ang)]), distance_upper_bound=gate)
+            poly = c.outer().points.astype(np.float32).reshape(-1, 1, 2)
+            fl = np.nonzero(flagged & (s_lab == 0))[0]
+            use[fl] = [cv2.pointPolygonTest(poly, (float(x), float(y)), False) < 0 for x, y in sampled.points[fl]]
+        img_pts, img_ang = sampled.points[use], sampled.tangents[use]
+        tree = cKDTree(np.column_stack([c_lifted, 8.0 * np.cos(c.tangents), 8.0 * np.sin(c.tangents)]))
+        dd, jj = tree.query(np.column_stack([img_pts + s_lab[use][:, None] * lift, 8.0 * np.cos(img_ang), 8.0 * np.sin(img_ang)]), distance_upper_bound=gate)
         keep = np.isfinite(dd)
         i_src = jj[keep]
         i_tgt = img_pts[keep]
@@ -444,6 +564,7 @@ def refine_articulated(
     escape_deg: float = 25.0,
     escape_below: float = 0.9,
     box_cuts_mask: bool = False,
+    whole_outline: bool = True,
 ) -> Estimate:
     """Recover the pose and joint values of an articulated ``model`` in ``image`` from an initial
     pose and configuration (default: every joint at 0 or mid-range).
@@ -530,6 +651,18 @@ def refine_articulated(
     (none lost). (The rigid :func:`finepose.fine.refine` keeps flagging them: there the same
     change moved 26 of the YCB test set's 412 targets each way, within 5 deg & 5 px 378 -> 376,
     ADD-S 397 -> 396; LM-O 330 -> 332 and 346 -> 345 of 353.)
+
+    ``whole_outline``: the mask's whole outline is aligned, not only its largest region's outer
+    boundary: its other regions (pieces of the object that something in front cuts apart: a
+    ruler's tip beyond an occluder) like that boundary, and its holes (a pair of scissors' finger
+    loops, the gap between open blades) with the silhouette's holes, each rendered hole paired
+    every round with the mask's hole it overlaps (:func:`_pair_holes`, IoU 0.5 or more; unpaired
+    holes pull nothing). Synthetic scenes, oracle masks: test scenes 226 -> 229 of 244, separate
+    set 109 -> 112 of 126, a fresh set (seed 99) 221 -> 221 of 249; the holes alone 229 / 110 /
+    220. (Tried for the holes: pairs by centre distance and area, 229 / 110 / 221, but they paired
+    a loop with a fragment of the other; all holes as one class, 227 / 110 / 224; the hole points
+    matched with the outer outline's, 225 / 110 / 222; holes only in the free finish,
+    225 / 110 / 222.)
     """
     from finepose.fine.evidence import gather_evidence, segment_object
 
@@ -571,7 +704,8 @@ def refine_articulated(
         features = "none"
     args = dict(ev=ev, renderer=renderer, n_points=n_points, rounds=rounds, init_uncertainty=init_uncertainty, joints=joints,
                 huber_px=huber_px, rigid_rounds=rigid_rounds, t0=t0, outside_falloff=outside_falloff, joint_step_deg=joint_step_deg,
-                features=features, anchor_weight=anchor_weight, cover=cover_mask and mask is not None)
+                features=features, anchor_weight=anchor_weight, cover=cover_mask and mask is not None,
+                more=_more_outline(ev) if whole_outline else None)
     short = {**args, "rounds": screen_rounds}  # the same alignment, fewer rounds
     start = 0
     if len(starts) > 1:
@@ -639,7 +773,8 @@ def refine_articulated(
             obs = segment_object(image, camera, posed, best.pose, renderer, bx, **SEGMENTATION)
             renderer.forget(posed)
             ev2 = gather_evidence(obs, bx, n_points, occluders)
-            again = _align(image, camera, model, best.pose, best.extra["joints"], **{**args, "ev": ev2, "rigid_rounds": 0, "cover": False})
+            again = _align(image, camera, model, best.pose, best.extra["joints"], **{**args, "ev": ev2, "rigid_rounds": 0, "cover": False,
+                                                                                  "more": _more_outline(ev2) if whole_outline else None})
             if again.ok:
                 best = again
         except FineposeError:

@@ -51,6 +51,12 @@ def signed_area(points: np.ndarray) -> float:
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
 
 
+def closed_length(points: np.ndarray) -> float:
+    """Length (px) of the closed polyline ``points`` (M, 2)."""
+    pts = np.asarray(points, dtype=np.float64)
+    return float(np.linalg.norm(np.diff(np.vstack([pts, pts[:1]]), axis=0), axis=1).sum())
+
+
 def resample_closed(points: np.ndarray, n_points: int, *extra: np.ndarray) -> tuple[np.ndarray, ...]:
     """``n_points`` positions evenly spaced by arc length along the closed polyline ``points`` (M, 2),
     with every array of ``extra`` ((M, k) values at the vertices) interpolated alike."""
@@ -95,8 +101,65 @@ def _oriented(boundary: np.ndarray) -> np.ndarray:
     return boundary
 
 
+def _regions(mask: np.ndarray):
+    """``cv2.findContours`` in two levels (regions' outer boundaries, their holes), and the index
+    of the largest region's outer boundary (None for an empty mask)."""
+    import cv2
+
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    contours, hierarchy = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return contours, hierarchy, None
+    top = [i for i in range(len(contours)) if hierarchy[0, i, 3] < 0]
+    return contours, hierarchy, max(top, key=lambda i: (cv2.contourArea(contours[i]), len(contours[i])))
+
+
+def _big_enough(c, min_area_px: float) -> bool:
+    import cv2
+
+    return cv2.contourArea(c) >= min_area_px and len(c) >= 8
+
+
+def hole_boundaries(mask: np.ndarray, min_area_px: float = 16.0) -> list[np.ndarray]:
+    """Boundary pixels (M, 2) as (column, row) of each hole of at least ``min_area_px`` in the
+    largest region of ``mask`` (a pair of scissors' finger loops): the region's own pixels round
+    the hole, running with negative signed area, so that the tangent turned by -90 deg points out
+    of the region (into the hole) as on the outer boundary."""
+    contours, hierarchy, outer = _regions(mask)
+    holes = []
+    child = hierarchy[0, outer, 2] if outer is not None else -1
+    while child >= 0:
+        if _big_enough(contours[child], min_area_px):
+            b = contours[child].reshape(-1, 2).astype(np.int64)
+            holes.append(b[::-1] if signed_area(b.astype(np.float64)) > 0 else b)
+        child = hierarchy[0, child, 0]
+    return holes
+
+
+def other_region_boundaries(mask: np.ndarray, min_area_px: float = 16.0) -> list[np.ndarray]:
+    """Outer boundary pixels (M, 2) as (column, row) of every region of ``mask`` but the largest,
+    of at least ``min_area_px`` (pieces of an object that something in front cuts apart), each
+    running with positive signed area like the largest one's."""
+    contours, hierarchy, outer = _regions(mask)
+    return [_oriented(contours[i].reshape(-1, 2).astype(np.int64)) for i in range(len(contours))
+            if hierarchy[0, i, 3] < 0 and i != outer and _big_enough(contours[i], min_area_px)]
+
+
 # How far (px) from something seen in front of it an object's outline counts as hidden.
 OCCLUDER_RADIUS_PX = 2.5
+
+
+def border_flags(points: np.ndarray, shape: tuple[int, int], box: tuple[float, float, float, float] | None = None,
+                 border_px: float = 1.5) -> np.ndarray:
+    """(N,) True where mask outline points (N, 2) lie within ``border_px`` of the border of an image
+    of ``shape`` (H, W) or of ``box`` ``(x, y, w, h)``: the object may go on past it."""
+    H, W = shape[:2]
+    x, y = points[:, 0], points[:, 1]
+    flags = (x < border_px + 0.5) | (y < border_px + 0.5) | (x > W - 0.5 - border_px) | (y > H - 0.5 - border_px)
+    if box is not None:
+        bx, by, bw, bh = box
+        flags |= (x < bx + border_px + 0.5) | (y < by + border_px + 0.5) | (x > bx + bw - 0.5 - border_px) | (y > by + bh - 0.5 - border_px)
+    return flags
 
 
 def mask_contour(
@@ -121,13 +184,8 @@ def mask_contour(
     if mask.ndim != 2:
         raise FineposeError(f"mask must be 2-D (H, W), got shape {mask.shape}")
     boundary = _oriented(_outer_boundary(mask, "mask"))
-    H, W = mask.shape
     (pts,) = resample_closed(boundary + 0.5, n_points)
-    x, y = pts[:, 0], pts[:, 1]
-    occl = (x < border_px + 0.5) | (y < border_px + 0.5) | (x > W - 0.5 - border_px) | (y > H - 0.5 - border_px)
-    if box is not None:
-        bx, by, bw, bh = box
-        occl |= (x < bx + border_px + 0.5) | (y < by + border_px + 0.5) | (x > bx + bw - 0.5 - border_px) | (y > by + bh - 0.5 - border_px)
+    occl = border_flags(pts, mask.shape, box, border_px)
     if occluders is not None:
         occl |= pixel_values(hidden_region(occluders, mask, occluder_radius_px), pts)
     return Contour(points=pts, tangents=tangent_angles(pts, 2), occluded=occl)
