@@ -534,3 +534,34 @@ def test_refine_local_search_runs_below_the_iou_gate_and_never_lowers_the_iou(re
     assert "local_search_tried" not in off.extra and on.extra["local_search_tried"]
     iou = lambda e: silhouette_iou(renderer, camera, duck.proxy(), e.pose, mask)  # noqa: E731
     assert iou(on) >= iou(off) - 1e-9
+
+
+def test_extra_outline_holds_the_masks_other_pieces_and_holes():
+    """A mask in two pieces (a band in front cuts a bar), the larger with a window: the smaller
+    piece's outer boundary comes back labelled 0, the window's boundary labelled 1, points about
+    ``spacing_px`` apart, flagged occluded only along the band (and nowhere without occluders)."""
+    from finepose.fine.evidence import extra_outline
+    from finepose.render.contour import signed_area
+
+    mask = np.zeros((100, 160), bool)
+    mask[40:60, 10:150] = True
+    mask[45:55, 30:50] = False  # a window in the larger piece
+    band = np.zeros_like(mask)
+    band[:, 100:106] = True
+    visible = mask & ~band
+    ev = gather_evidence(visible, None, 120, occluders=band)
+    (contour, labels) = extra_outline(ev, 2.0)
+    piece, hole = labels == 0, labels == 1
+    assert set(np.unique(labels)) == {0.0, 1.0}
+    assert contour.points[piece, 0].min() > 105 and contour.points[hole, 0].max() < 51
+    assert signed_area(contour.points[piece]) > 0 > signed_area(contour.points[hole])
+    assert abs(piece.sum() - 2 * (44 + 20) / 2.0) <= 2 and abs(hole.sum() - 2 * (20 + 10) / 2.0) <= 3
+    near_band = contour.points[:, 0] < 108.5
+    np.testing.assert_array_equal(contour.occluded, piece & near_band)
+    assert extra_outline(ev, 2.0, holes=False)[1].max() == 0
+    assert not extra_outline(gather_evidence(visible, None, 120), 2.0)[0].occluded.any()
+    left = mask & (np.arange(160) < 100)[None, :]
+    assert set(np.unique(extra_outline(gather_evidence(left, None, 120), 2.0)[1])) == {1.0}  # the window alone
+    solid = np.zeros_like(mask)
+    solid[40:60, 10:90] = True
+    assert extra_outline(gather_evidence(solid, None, 120), 2.0) is None

@@ -25,14 +25,15 @@ from scipy.spatial import cKDTree
 
 from finepose.errors import FineposeError
 from finepose.estimate import Estimate
+from finepose.fine.evidence import MIN_LOOP_AREA_PX
 from finepose.fine.refine import render_shading_agreement, window_iou
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import (Pose, rotation_exp, rotation_log, skew, so3_left_jacobian, so3_left_jacobian_inverse,
                                      turns_about_camera_axes)
 from finepose.geometry.projection import backproject
 from finepose.models.articulated import ArticulatedModel
-from finepose.render.contour import (Contour, _oriented, _outer_boundary, border_flags, closed_length, hole_boundaries,
-                                     other_region_boundaries, pixel_values, resample_closed, tangent_angles)
+from finepose.render.contour import (Contour, _oriented, _outer_boundary, closed_length, hole_boundaries, pixel_values,
+                                     resample_closed, tangent_angles)
 from finepose.render.renderer import RenderResult, Renderer, default_renderer, points_window
 
 # The segmentation without a mask: GrabCut with wide seed margins, because the seed silhouette is
@@ -40,9 +41,6 @@ from finepose.render.renderer import RenderResult, Renderer, default_renderer, p
 # scenes, 30 images: success 0.26, against 0.12 with the CRF segmentation of rigid objects.
 SEGMENTATION = dict(method="grabcut", margins=(0.12, 0.18), iterations=4)
 
-# Holes in a silhouette smaller than this (px) are not aligned: a pixel-wide gap between two links
-# comes and goes with a fraction of a pixel's motion.
-HOLE_MIN_AREA_PX = 16.0
 # Observed hole j's points are matched in a copy of the image plane this far off (px) along x,
 # where only the model hole paired with it lies (:func:`_pair_holes`).
 _HOLE_LIFT_PX = 1e5
@@ -109,7 +107,7 @@ def articulated_contour(renderer: Renderer, camera: Camera, model: ArticulatedMo
     if not sil.any():
         raise FineposeError(f"model {model.name}: projects to nothing at this pose")
     outer = _oriented(_outer_boundary(sil, f"model {model.name}"))
-    loops = [outer] + (hole_boundaries(sil, HOLE_MIN_AREA_PX) if holes else [])
+    loops = [outer] + (hole_boundaries(sil, MIN_LOOP_AREA_PX) if holes else [])
     T = model.link_transforms(q)
     Ti = [np.linalg.inv(T[lk]) for lk in model.links]
     spacing = None
@@ -153,24 +151,15 @@ class _MoreOutline:
 
 
 def _more_outline(ev) -> _MoreOutline | None:
-    """The rest of the evidence's mask outline (:class:`_MoreOutline`), flagged occluded as the
-    outer one is (image border, ``ev.box``, next to things seen in front); None if there is none."""
-    pieces = other_region_boundaries(ev.mask, HOLE_MIN_AREA_PX)
-    holes = hole_boundaries(ev.mask, HOLE_MIN_AREA_PX)
-    if not pieces and not holes:
+    """The rest of the evidence's mask outline (:func:`~finepose.fine.evidence.extra_outline`), dense
+    and at the sampled contour's spacing; None if there is none."""
+    from finepose.fine.evidence import extra_outline
+
+    dense = extra_outline(ev, 1.0)
+    if dense is None:
         return None
-    labels = [0] * len(pieces) + list(range(1, len(holes) + 1))
-    spacing = closed_length(ev.sampled.points) / len(ev.sampled.points)
-    out = []
-    for per_px in (1.0, spacing):
-        loops = [resample_closed(b + 0.5, max(8, int(round(closed_length(b) / per_px))))[0] for b in pieces + holes]
-        pts = np.vstack(loops)
-        occluded = border_flags(pts, ev.mask.shape, ev.box, 0.6)
-        if ev.hidden is not None:
-            occluded |= pixel_values(ev.hidden, pts)
-        out.append((Contour(pts, np.concatenate([tangent_angles(p, 2) for p in loops]), occluded),
-                    np.repeat(labels, [len(p) for p in loops]).astype(float)))
-    return _MoreOutline(out[0][0], out[1][0], out[0][1], out[1][1], len(holes))
+    sampled = extra_outline(ev, closed_length(ev.sampled.points) / len(ev.sampled.points))
+    return _MoreOutline(dense[0], sampled[0], dense[1], sampled[1], int(dense[1].max()))
 
 
 def _pair_holes(c: LinkContour, more: _MoreOutline, min_iou: float = 0.5) -> np.ndarray:

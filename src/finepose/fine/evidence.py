@@ -16,10 +16,14 @@ from finepose.errors import FineposeError
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose
 from finepose.models.object_model import ObjectModel
-from finepose.render.contour import Contour, hidden_region, mask_contour, pixel_values
+from finepose.render.contour import (Contour, border_flags, closed_length, hidden_region, hole_boundaries, mask_contour,
+                                     other_region_boundaries, pixel_values, resample_closed, tangent_angles)
 from finepose.render.renderer import Renderer
 
 MIN_MASK_PX = 30
+# Regions and holes of a mask smaller than this (px) are left out of its outline: a pixel-wide gap
+# comes and goes with a fraction of a pixel's motion.
+MIN_LOOP_AREA_PX = 16.0
 
 
 @dataclass
@@ -296,6 +300,26 @@ def gather_evidence(mask: np.ndarray, box: tuple[float, float, float, float] | N
         dense.occluded |= pixel_values(hidden, dense.points)
         sampled.occluded |= pixel_values(hidden, sampled.points)
     return Evidence(mask=mask, dense=dense, sampled=sampled, box=box, hidden=hidden)
+
+
+def extra_outline(ev: Evidence, spacing_px: float, holes: bool = True) -> tuple[Contour, np.ndarray] | None:
+    """The outline of ``ev.mask`` beyond its largest region's outer boundary, resampled every
+    ``spacing_px``: the outer boundaries of its other regions (label 0: pieces of the object that
+    something in front cuts apart) and with ``holes`` the boundaries of the largest region's holes
+    (label ``j + 1`` for hole ``j``), of :data:`MIN_LOOP_AREA_PX` or more; a loop's points
+    consecutive, flagged occluded as the outer outline's are (image border, ``ev.box``,
+    ``ev.hidden``). Returns the contour and each point's label (N,), or None if there is none."""
+    pieces = other_region_boundaries(ev.mask, MIN_LOOP_AREA_PX)
+    inner = hole_boundaries(ev.mask, MIN_LOOP_AREA_PX) if holes else []
+    if not pieces and not inner:
+        return None
+    loops = [resample_closed(b + 0.5, max(8, int(round(closed_length(b) / spacing_px))))[0] for b in pieces + inner]
+    pts = np.vstack(loops)
+    occluded = border_flags(pts, ev.mask.shape, ev.box, 0.6)
+    if ev.hidden is not None:
+        occluded |= pixel_values(ev.hidden, pts)
+    labels = np.repeat([0] * len(pieces) + list(range(1, len(inner) + 1)), [len(p) for p in loops]).astype(float)
+    return Contour(pts, np.concatenate([tangent_angles(p, 2) for p in loops]), occluded), labels
 
 
 def sobel_xy(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

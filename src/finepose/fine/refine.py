@@ -14,7 +14,7 @@ from finepose.estimate import Estimate
 from finepose.evaluate.metrics import contour_re_rmse
 from finepose.fine.ensemble import FEATURES, SOURCES, ensemble_matches, prosac_inliers, source_matches
 from finepose.fine.evidence import (
-    SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, gather_evidence, segment_object, sobel_xy,
+    SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, extra_outline, gather_evidence, segment_object, sobel_xy,
 )
 from finepose.fine.features import Matches
 from finepose.fine.lm_icp import ImageEvidence, IcpResult, lm_icp
@@ -303,6 +303,7 @@ def refine(
     local_search_keep: int = 3,
     local_search_margin: float = 0.0,
     cover_mask: bool = True,
+    whole_outline: bool = True,
     finalists: int = 1,
     appearance: bool = False,
     init_joints: Mapping[str, float] | None = None,
@@ -388,6 +389,13 @@ def refine(
             ADD-S(0.1 d) 0.979 -> 0.974 / 0.930 -> 0.939, within 5 deg & 5 px 0.921 -> 0.931 /
             0.827 -> 0.832, for (8, 16), 3 and 0 (6-12-18 deg, 12-24 deg or 5 kept: no better;
             margin 0.01 or none: the same poses but one, finishing more often).
+        whole_outline: the outer boundaries of the mask's other regions (pieces of the object
+            that something in front cuts apart) join its largest region's as the observed
+            outline (:func:`~finepose.fine.evidence.extra_outline`; holes are aligned only by
+            :func:`~finepose.fine.articulated.refine_articulated`). Synthetic test sets,
+            oracle masks: LM-O within 5 deg & 5 px 330 -> 331, ADD-S(0.1 d) 346 -> 348 of 353;
+            YCB 378 -> 379, 397 -> 397 of 412; separate sets LM-O 179 / 184 of 189 unchanged, YCB
+            187 -> 188 / 205 of 214. (A mask in pieces: 15 of LM-O's 355 targets, 7 of them missed.)
         cover_mask: with a mask, its outline pulls the silhouette outwards even along the
             stretches flagged occluded (next to other things seen, or cut by the image border)
             wherever the silhouette leaves the mask uncovered: the object may go on under what
@@ -507,7 +515,12 @@ def refine(
             except FineposeError:
                 break
             primary, variants = [best_pose], []
-        dense = ImageEvidence.from_contour(ev.dense, cover_occluded=mask is not None and cover_mask)
+        outline = ev.dense
+        pieces = extra_outline(ev, 1.0, holes=False) if whole_outline else None
+        if pieces is not None:
+            outline = Contour(np.vstack([ev.dense.points, pieces[0].points]), np.concatenate([ev.dense.tangents, pieces[0].tangents]),
+                              np.concatenate([ev.dense.occluded, pieces[0].occluded]))
+        dense = ImageEvidence.from_contour(outline, cover_occluded=mask is not None and cover_mask)
         icp = dict(n_points=n_points, prior_sigma=prior, edges=edges if interior_edges else None, photo=photo,
                    box=box if (box_term and mask is None) else None, hidden=ev.hidden)
 
