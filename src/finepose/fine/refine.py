@@ -389,10 +389,12 @@ def refine(
             ADD-S(0.1 d) 0.979 -> 0.974 / 0.930 -> 0.939, within 5 deg & 5 px 0.921 -> 0.931 /
             0.827 -> 0.832, for (8, 16), 3 and 0 (6-12-18 deg, 12-24 deg or 5 kept: no better;
             margin 0.01 or none: the same poses but one, finishing more often).
-        whole_outline: the outer boundaries of the mask's other regions (pieces of the object
-            that something in front cuts apart) join its largest region's as the observed
-            outline (:func:`~finepose.fine.evidence.extra_outline`; holes are aligned only by
-            :func:`~finepose.fine.articulated.refine_articulated`). Synthetic test sets,
+        whole_outline: with a given ``mask``, the outer boundaries of its other regions (pieces
+            of the object that something in front cuts apart) join its largest region's as the
+            observed outline (:func:`~finepose.fine.evidence.extra_outline`; holes are aligned
+            only by :func:`~finepose.fine.articulated.refine_articulated`). Not for a
+            segmentation, whose other regions are mostly stray blobs of background: on real LM-O
+            (no mask) they cost 0.30 -> 0.54 s per object for ADD-S 0.814 -> 0.811. Synthetic test sets,
             oracle masks: LM-O within 5 deg & 5 px 330 -> 331, ADD-S(0.1 d) 346 -> 348 of 353;
             YCB 378 -> 379, 397 -> 397 of 412; separate sets LM-O 179 / 184 of 189 unchanged, YCB
             187 -> 188 / 205 of 214. (A mask in pieces: 15 of LM-O's 355 targets, 7 of them missed.)
@@ -516,7 +518,7 @@ def refine(
                 break
             primary, variants = [best_pose], []
         outline = ev.dense
-        pieces = extra_outline(ev, 1.0, holes=False) if whole_outline else None
+        pieces = extra_outline(ev, 1.0, holes=False) if whole_outline and mask is not None else None
         if pieces is not None:
             outline = Contour(np.vstack([ev.dense.points, pieces[0].points]), np.concatenate([ev.dense.tangents, pieces[0].tangents]),
                               np.concatenate([ev.dense.occluded, pieces[0].occluded]))
