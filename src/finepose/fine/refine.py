@@ -394,7 +394,8 @@ def refine(
             observed outline (:func:`~finepose.fine.evidence.extra_outline`; holes are aligned
             only by :func:`~finepose.fine.articulated.refine_articulated`). Not for a
             segmentation, whose other regions are mostly stray blobs of background: on real LM-O
-            (no mask) they cost 0.30 -> 0.54 s per object for ADD-S 0.814 -> 0.811. Synthetic test sets,
+            (no mask) AR_MSPD 0.864 -> 0.863, ADD-S 0.814 -> 0.811 with them (0.36 / 0.37 s
+            per object in a paired run). Synthetic test sets,
             oracle masks: LM-O within 5 deg & 5 px 330 -> 331, ADD-S(0.1 d) 346 -> 348 of 353;
             YCB 378 -> 379, 397 -> 397 of 412; separate sets LM-O 179 / 184 of 189 unchanged, YCB
             187 -> 188 / 205 of 214. (A mask in pieces: 15 of LM-O's 355 targets, 7 of them missed.)
