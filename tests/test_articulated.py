@@ -521,13 +521,13 @@ def test_contour_with_holes_runs_round_the_finger_loops(objects, renderer, camer
     from scipy.spatial import cKDTree
 
     from finepose.fine.articulated import _model_points, articulated_contour, render_articulated
-    from finepose.render.contour import _outer_boundary, closed_length, hole_boundaries
+    from finepose.render.contour import _outer_boundary, closed_length, mask_boundaries
 
     m = objects["scissors"]
     q = {"pivot": 0.3}
     truth = viewpoint_to_pose(Viewpoint(0.0, 60.0, 0.0, 400.0), ray=camera.pixel_rays([[320.0, 240.0]])[0])
     sil = render_articulated(renderer, camera, m, truth, q)[0].mask > 0
-    holes = hole_boundaries(sil)
+    holes = mask_boundaries(sil)[2]
     assert len(holes) == 3
     c = articulated_contour(renderer, camera, m, truth, q, n_points=200, holes=True)
     plain = articulated_contour(renderer, camera, m, truth, q, n_points=200)
@@ -546,18 +546,13 @@ def test_contour_with_holes_runs_round_the_finger_loops(objects, renderer, camer
 def test_model_holes_pair_with_the_observed_holes_they_overlie():
     """Each model hole pairs with the nearest observed hole of about its size; one far off or of
     another size pairs with none, and no observed hole takes two."""
-    from finepose.fine.articulated import LinkContour, _MoreOutline, _pair_holes
-    from finepose.render.contour import Contour
+    from finepose.fine.articulated import LinkContour, _pair_holes
 
     def ring(cx, cy, r, n=24):
         a = -np.linspace(0, 2 * np.pi, n, endpoint=False)  # negative signed area, as holes run
         return np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a)])
 
     observed = [ring(100, 100, 10), ring(140, 100, 10), ring(300, 300, 10)]
-    pts = np.vstack(observed)
-    loop = np.repeat(np.arange(3), 24)
-    flat = Contour(pts, np.zeros(len(pts)), np.zeros(len(pts), bool))
-    holes = _MoreOutline(flat, flat, loop + 1.0, loop + 1.0, 3)
     # Model holes: near the second, near the first, a twin of the first a little farther, one the
     # size of the third but 4x its area off, and one with nothing near.
     model = [ring(142, 101, 10), ring(101, 99, 10.5), ring(103, 101, 10), ring(300, 300, 20), ring(500, 50, 10)]
@@ -565,7 +560,7 @@ def test_model_holes_pair_with_the_observed_holes_they_overlie():
     allp = np.vstack([outer] + model)
     lp = np.concatenate([np.zeros(24, int)] + [np.full(24, k + 1) for k in range(len(model))])
     c = LinkContour(allp, np.zeros(len(allp)), np.zeros(len(allp), int), np.zeros((len(allp), 3)), np.zeros(len(allp), bool), lp)
-    np.testing.assert_array_equal(_pair_holes(c, holes), [1, 0, -1, -1, -1])
+    np.testing.assert_array_equal(_pair_holes(c, observed), [1, 0, -1, -1, -1])
 
 
 def _along_main_axis(region: np.ndarray) -> tuple[np.ndarray, float]:

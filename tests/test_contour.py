@@ -108,12 +108,12 @@ def test_empty_mask_and_invisible_model(renderer, camera, box_model):
         model_contour(renderer, camera, box_model, Pose(np.eye(3), [0, 0, -500.0]))
 
 
-def test_hole_and_other_region_boundaries():
+def test_mask_boundaries_give_the_outer_boundary_other_regions_and_holes():
     """A square frame with a 12 x 12 px window, a 2 x 2 px pinhole and an island inside the window;
-    a smaller blob elsewhere with its own hole: of the holes, the frame's window alone comes back,
-    as the frame's pixels bordering it, running so that the tangent turned by -90 deg points into
-    the window; of the other regions, the blob."""
-    from finepose.render.contour import hole_boundaries, other_region_boundaries, tangent_angles
+    a smaller blob elsewhere with its own hole: the outer boundary is `_outer_boundary`'s; of the
+    holes, the frame's window alone comes back, as the frame's pixels bordering it, running so that
+    the tangent turned by -90 deg points into the window; of the other regions, the blob."""
+    from finepose.render.contour import _oriented, _outer_boundary, mask_boundaries, tangent_angles
 
     mask = np.zeros((80, 120), bool)
     mask[10:60, 10:60] = True
@@ -122,7 +122,9 @@ def test_hole_and_other_region_boundaries():
     mask[45:47, 45:47] = False       # a pinhole: 4 px
     mask[10:30, 80:100] = True       # a smaller region, with a hole of its own
     mask[15:25, 85:95] = False
-    (hole,) = hole_boundaries(mask, min_area_px=16.0)
+    outer, others, holes = mask_boundaries(mask, min_area_px=16.0)
+    np.testing.assert_array_equal(outer, _oriented(_outer_boundary(mask, "test")))
+    (hole,) = holes
     x, y = hole[:, 0], hole[:, 1]
     assert mask[y, x].all() and x.min() == 19 and x.max() == 32 and y.min() == 19 and y.max() == 32
     assert signed_area(hole.astype(float)) < 0
@@ -131,10 +133,10 @@ def test_hole_and_other_region_boundaries():
     normal = np.column_stack([np.sin(t), -np.cos(t)])
     to_centre = np.array([26.0, 26.0]) - pts
     assert (np.einsum("ij,ij->i", normal, to_centre) > 0).mean() > 0.95
-    assert len(hole_boundaries(mask, min_area_px=1.0)) == 2  # the pinhole too
-    assert hole_boundaries(np.zeros((5, 5), bool)) == []
+    assert len(mask_boundaries(mask, min_area_px=1.0)[2]) == 2  # the pinhole too
+    with pytest.raises(FineposeError, match="empty mask"):
+        mask_boundaries(np.zeros((5, 5), bool))
     # The other regions: the smaller blob (the island in the window is under 16 px).
-    (other,) = other_region_boundaries(mask, min_area_px=16.0)
+    (other,) = others
     assert signed_area(other.astype(float)) > 0 and mask[other[:, 1], other[:, 0]].all()
     assert (other[:, 0].min(), other[:, 0].max(), other[:, 1].min(), other[:, 1].max()) == (80, 99, 10, 29)
-    assert other_region_boundaries(np.zeros((5, 5), bool)) == []

@@ -25,15 +25,16 @@ from scipy.spatial import cKDTree
 
 from finepose.errors import FineposeError
 from finepose.estimate import Estimate
-from finepose.fine.evidence import MIN_LOOP_AREA_PX
+from finepose.fine.evidence import MIN_LOOP_AREA_PX, extra_outline, gather_evidence, segment_object
+from finepose.fine.lm_icp import ImageEvidence, project_with_jacobian
 from finepose.fine.refine import render_shading_agreement, window_iou
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import (Pose, rotation_exp, rotation_log, skew, so3_left_jacobian, so3_left_jacobian_inverse,
                                      turns_about_camera_axes)
 from finepose.geometry.projection import backproject
 from finepose.models.articulated import ArticulatedModel
-from finepose.render.contour import (Contour, _oriented, _outer_boundary, closed_length, hole_boundaries, pixel_values,
-                                     resample_closed, tangent_angles)
+from finepose.render.contour import (Contour, _oriented, _outer_boundary, closed_length, join_contours, mask_boundaries,
+                                     pixel_values, resample_closed, tangent_angles)
 from finepose.render.renderer import RenderResult, Renderer, default_renderer, points_window
 
 # The segmentation without a mask: GrabCut with wide seed margins, because the seed silhouette is
@@ -41,9 +42,9 @@ from finepose.render.renderer import RenderResult, Renderer, default_renderer, p
 # scenes, 30 images: success 0.26, against 0.12 with the CRF segmentation of rigid objects.
 SEGMENTATION = dict(method="grabcut", margins=(0.12, 0.18), iterations=4)
 
-# Observed hole j's points are matched in a copy of the image plane this far off (px) along x,
+# Observed hole j's points are matched in a copy of the image plane shifted j + 1 times this (px),
 # where only the model hole paired with it lies (:func:`_pair_holes`).
-_HOLE_LIFT_PX = 1e5
+_HOLE_LIFT = np.array([1e5, 0.0])
 
 
 def render_articulated(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping[str, float],
@@ -100,17 +101,20 @@ class LinkContour:
 def articulated_contour(renderer: Renderer, camera: Camera, model: ArticulatedModel, pose: Pose, q: Mapping[str, float],
                         n_points: int = 200, holes: bool = False) -> LinkContour:
     """The silhouette contour at (``pose``, ``q``): ``n_points`` along its outer boundary, and with
-    ``holes`` also the boundaries of its holes (:func:`~finepose.render.contour.hole_boundaries`)
+    ``holes`` also the boundaries of its holes (:func:`~finepose.render.contour.mask_boundaries`)
     at the same spacing."""
     res, names, (x0, y0) = render_articulated_window(renderer, camera, model, pose, q)
     sil = res.mask > 0
     if not sil.any():
         raise FineposeError(f"model {model.name}: projects to nothing at this pose")
-    outer = _oriented(_outer_boundary(sil, f"model {model.name}"))
-    loops = [outer] + (hole_boundaries(sil, MIN_LOOP_AREA_PX) if holes else [])
+    if holes:  # one trace for the outer boundary and the holes
+        outer, _, inner = mask_boundaries(sil, MIN_LOOP_AREA_PX, f"model {model.name}")
+    else:
+        outer, inner = _oriented(_outer_boundary(sil, f"model {model.name}")), []
+    loops = [outer] + inner
     T = model.link_transforms(q)
     Ti = [np.linalg.inv(T[lk]) for lk in model.links]
-    spacing = None
+    spacing = max(closed_length(outer), 1e-9) / n_points
     parts = []
     for k, boundary in enumerate(loops):
         inst = res.mask[boundary[:, 1], boundary[:, 0]] - 1
@@ -123,8 +127,6 @@ def articulated_contour(renderer: Renderer, camera: Camera, model: ArticulatedMo
             sel = link_idx == li
             p_link[sel] = p_model[sel] @ Ti[li][:3, :3].T + Ti[li][:3, 3]
         n = n_points if k == 0 else max(8, int(round(closed_length(uv) / spacing)))
-        if k == 0:
-            spacing = max(closed_length(uv), 1e-9) / n_points
         pts, p3, lf = resample_closed(uv, n, p_link, link_idx.astype(np.float64)[:, None])
         # Resampling interpolates between neighbours: a point between two links takes the nearer one's.
         parts.append((pts, tangent_angles(pts, 2), np.rint(lf[:, 0]).astype(int), p3, np.full(n, k)))
@@ -135,37 +137,43 @@ def articulated_contour(renderer: Renderer, camera: Camera, model: ArticulatedMo
 
 
 @dataclass
-class _MoreOutline:
-    """An observed mask's outline beyond its largest region's outer boundary: the outer boundaries
-    of its other regions (pieces of the object that something in front cuts apart) and the
-    boundaries of the largest region's holes. ``dense`` (a point per pixel of length) and
-    ``sampled`` (at the spacing of the outer sampled contour) hold all of them, a loop's points
-    consecutive; ``dense_label`` and ``sampled_label`` each point's loop: 0 on another region,
-    ``j + 1`` on hole ``j`` (``holes`` of them)."""
+class _Outline:
+    """The observed outline an alignment matches, built once per evidence: the evidence's outer
+    contour and, with ``whole``, the rest of its mask's outline (the outer boundaries of its other
+    regions and the holes of the largest: :func:`~finepose.fine.evidence.extra_outline`), joined.
+    ``dense`` (a point per pixel of length) takes the model's points: its points are lifted by
+    ``label x _HOLE_LIFT`` (label 0 on a region's outer boundary, ``j + 1`` on hole
+    ``j``), so that a hole's points are found only from the model hole paired with it;
+    ``dense_points`` are the unlifted ones. ``sampled`` (at the outer sampled contour's spacing,
+    labels ``sampled_label``) pulls the model's points. ``holes``: each hole's dense outline (M, 2),
+    for the pairing."""
 
-    dense: Contour
+    dense: ImageEvidence
+    dense_points: np.ndarray
     sampled: Contour
-    dense_label: np.ndarray
     sampled_label: np.ndarray
-    holes: int
+    holes: list[np.ndarray]
 
 
-def _more_outline(ev) -> _MoreOutline | None:
-    """The rest of the evidence's mask outline (:func:`~finepose.fine.evidence.extra_outline`), dense
-    and at the sampled contour's spacing; None if there is none."""
-    from finepose.fine.evidence import extra_outline
+def _observed_outline(ev, whole: bool) -> _Outline:
+    """The :class:`_Outline` of the evidence ``ev``."""
+    dense, sampled = ev.dense, ev.sampled
+    d_lab, s_lab = np.zeros(len(dense.points)), np.zeros(len(sampled.points))
+    more_dense = extra_outline(ev, 1.0) if whole else None
+    holes = []
+    if more_dense is not None:
+        more_sampled = extra_outline(ev, closed_length(sampled.points) / len(sampled.points))
+        dense, sampled = join_contours(dense, more_dense[0]), join_contours(sampled, more_sampled[0])
+        d_lab, s_lab = np.concatenate([d_lab, more_dense[1]]), np.concatenate([s_lab, more_sampled[1]])
+        holes = [dense.points[d_lab == j + 1] for j in range(int(d_lab.max()))]
+    lifted = Contour(dense.points + d_lab[:, None] * _HOLE_LIFT, dense.tangents, dense.occluded)
+    return _Outline(ImageEvidence.from_contour(lifted), dense.points, sampled, s_lab, holes)
 
-    dense = extra_outline(ev, 1.0)
-    if dense is None:
-        return None
-    sampled = extra_outline(ev, closed_length(ev.sampled.points) / len(ev.sampled.points))
-    return _MoreOutline(dense[0], sampled[0], dense[1], sampled[1], int(dense[1].max()))
 
-
-def _pair_holes(c: LinkContour, more: _MoreOutline, min_iou: float = 0.5) -> np.ndarray:
+def _pair_holes(c: LinkContour, seen: Sequence[np.ndarray], min_iou: float = 0.5) -> np.ndarray:
     """For each hole ``k = 1..K`` of the model contour ``c``, the observed hole it is aligned with
-    (``j`` of ``more``'s hole ``j``), or -1: the pairs whose regions overlap with an IoU of ``min_iou`` or
-    more, the most overlapping first, each observed hole in one pair at most. Holes come and go
+    (index into ``seen``, the observed holes' outlines, each (M, 2) px), or -1: the pairs whose
+    regions overlap with an IoU of ``min_iou`` or more, the most overlapping first, each observed hole in one pair at most. Holes come and go
     with the pose (a finger loop crossing the other splits both), and a point matched to an
     unrelated hole's outline pulls the fit off."""
     import cv2
@@ -175,7 +183,6 @@ def _pair_holes(c: LinkContour, more: _MoreOutline, min_iou: float = 0.5) -> np.
     if n == 0:
         return pair
     model = [c.points[c.loop == k + 1] for k in range(n)]
-    seen = [more.dense.points[more.dense_label == j + 1] for j in range(more.holes)]
     scored = []
     for k, a in enumerate(model):
         for j, b in enumerate(seen):
@@ -196,13 +203,6 @@ def _pair_holes(c: LinkContour, more: _MoreOutline, min_iou: float = 0.5) -> np.
             pair[k] = j
             taken.add(j)
     return pair
-
-
-def _joined(a: Contour, b: Contour | None) -> Contour:
-    """The points of ``a`` and then ``b``'s (image contours)."""
-    if b is None:
-        return a
-    return Contour(np.vstack([a.points, b.points]), np.concatenate([a.tangents, b.tangents]), np.concatenate([a.occluded, b.occluded]))
 
 
 def _project(camera: Camera, R: np.ndarray, t: np.ndarray, model: ArticulatedModel, q: np.ndarray, link: np.ndarray,
@@ -285,8 +285,6 @@ def _round_problem(camera: Camera, model: ArticulatedModel, base_pose: Pose, fix
     unless ``fixed_q`` holds them. Residuals: ``weight`` x the point-to-line distances (px) of the
     contour correspondences (link, link-frame point) -> (image point, normal), ``w_anchor`` x the
     anchors' reprojection errors (u and v), and the prior on the initial pose."""
-    from finepose.fine.lm_icp import project_with_jacobian
-
     n = len(link)
     if anchors is not None:  # one kinematic and projection pass for both point sets
         link, p_link = np.concatenate([link, anchors[0]]), np.concatenate([p_link, anchors[1]])
@@ -335,23 +333,16 @@ def _round_problem(camera: Camera, model: ArticulatedModel, base_pose: Pose, fix
 
 def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, init_uncertainty, joints, huber_px,
            rigid_rounds, t0, outside_falloff: float = 2.0, joint_step_deg: float | None = 10.0, features: str = "none",
-           anchor_weight: float = 0.2, cover: bool = False, more: _MoreOutline | None = None) -> Estimate:
+           anchor_weight: float = 0.2, cover: bool = False, outline: _Outline | None = None) -> Estimate:
     """One alignment from (``init_pose``, ``q0``) on the evidence ``ev`` (see :func:`refine_articulated`);
-    ``more``: the rest of the mask's outline (:func:`_more_outline`): its other regions matched like
-    its outer boundary, its holes with the silhouette's holes paired with them."""
+    ``outline``: ``ev``'s observed outline (:func:`_observed_outline`; None: its outer contour alone)."""
     import cv2
 
-    from finepose.fine.lm_icp import ImageEvidence
-
     box = ev.box
-    # Each observed outline point's label: 0 on a region's outer boundary, j + 1 on hole j.
-    dense_c, sampled = _joined(ev.dense, more and more.dense), _joined(ev.sampled, more and more.sampled)
-    d_lab = np.concatenate([np.zeros(len(ev.dense.points)), more.dense_label if more else []])
-    s_lab = np.concatenate([np.zeros(len(ev.sampled.points)), more.sampled_label if more else []])
-    holes = more is not None and more.holes > 0
-    lift = np.array([_HOLE_LIFT_PX, 0.0])
-    dense = ImageEvidence.from_contour(Contour(dense_c.points + d_lab[:, None] * lift, dense_c.tangents, dense_c.occluded))
+    outline = outline or _observed_outline(ev, False)
+    dense, sampled, s_lab = outline.dense, outline.sampled, outline.sampled_label
     flagged = sampled.occluded
+    holes = bool(outline.holes)
 
     nq = len(model.joints)
     lo = np.concatenate([np.full(6, -np.inf), [j.lower for j in model.joints]])
@@ -384,13 +375,13 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
         # to nothing.
         m_lab = np.zeros(len(c.points))
         if holes and c.loop.max() > 0:
-            pair = _pair_holes(c, more)[c.loop[c.loop > 0] - 1]
+            pair = _pair_holes(c, outline.holes)[c.loop[c.loop > 0] - 1]
             m_lab[c.loop > 0] = np.where(pair >= 0, pair + 1.0, -1.0)
         ok_m &= m_lab >= 0
-        c_lifted = c.points + m_lab[:, None] * lift
+        c_lifted = c.points + m_lab[:, None] * _HOLE_LIFT
         mi, _ = dense.match(c_lifted[ok_m], c.tangents[ok_m], gate)
         m_sel = np.nonzero(ok_m)[0][mi >= 0]
-        m_tgt = dense_c.points[mi[mi >= 0]]
+        m_tgt = outline.dense_points[mi[mi >= 0]]
         m_nrm = dense.normals[mi[mi >= 0]]
         # Image -> model: each observed point to its nearest model contour point; with ``cover``
         # also the flagged ones outside the silhouette, which may only push it outwards (as in
@@ -402,7 +393,7 @@ def _align(image, camera, model, init_pose, q0, ev, renderer, n_points, rounds, 
             use[fl] = [cv2.pointPolygonTest(poly, (float(x), float(y)), False) < 0 for x, y in sampled.points[fl]]
         img_pts, img_ang = sampled.points[use], sampled.tangents[use]
         tree = cKDTree(np.column_stack([c_lifted, 8.0 * np.cos(c.tangents), 8.0 * np.sin(c.tangents)]))
-        dd, jj = tree.query(np.column_stack([img_pts + s_lab[use][:, None] * lift, 8.0 * np.cos(img_ang), 8.0 * np.sin(img_ang)]), distance_upper_bound=gate)
+        dd, jj = tree.query(np.column_stack([img_pts + s_lab[use][:, None] * _HOLE_LIFT, 8.0 * np.cos(img_ang), 8.0 * np.sin(img_ang)]), distance_upper_bound=gate)
         keep = np.isfinite(dd)
         i_src = jj[keep]
         i_tgt = img_pts[keep]
@@ -653,8 +644,6 @@ def refine_articulated(
     matched with the outer outline's, 225 / 110 / 222; holes only in the free finish,
     225 / 110 / 222.)
     """
-    from finepose.fine.evidence import gather_evidence, segment_object
-
     from finepose.fine.ensemble import FEATURES
 
     t0 = time.perf_counter()
@@ -694,7 +683,7 @@ def refine_articulated(
     args = dict(ev=ev, renderer=renderer, n_points=n_points, rounds=rounds, init_uncertainty=init_uncertainty, joints=joints,
                 huber_px=huber_px, rigid_rounds=rigid_rounds, t0=t0, outside_falloff=outside_falloff, joint_step_deg=joint_step_deg,
                 features=features, anchor_weight=anchor_weight, cover=cover_mask and mask is not None,
-                more=_more_outline(ev) if whole_outline else None)
+                outline=_observed_outline(ev, whole_outline))
     short = {**args, "rounds": screen_rounds}  # the same alignment, fewer rounds
     start = 0
     if len(starts) > 1:
@@ -763,7 +752,7 @@ def refine_articulated(
             renderer.forget(posed)
             ev2 = gather_evidence(obs, bx, n_points, occluders)
             again = _align(image, camera, model, best.pose, best.extra["joints"], **{**args, "ev": ev2, "rigid_rounds": 0, "cover": False,
-                                                                                  "more": _more_outline(ev2) if whole_outline else None})
+                                                                                  "outline": _observed_outline(ev2, whole_outline)})
             if again.ok:
                 best = again
         except FineposeError:

@@ -16,8 +16,8 @@ from finepose.errors import FineposeError
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose
 from finepose.models.object_model import ObjectModel
-from finepose.render.contour import (Contour, border_flags, closed_length, hidden_region, hole_boundaries, mask_contour,
-                                     other_region_boundaries, pixel_values, resample_closed, tangent_angles)
+from finepose.render.contour import (Contour, border_flags, closed_length, hidden_region, mask_boundaries, mask_contour,
+                                     pixel_values, resample_closed, tangent_angles)
 from finepose.render.renderer import Renderer
 
 MIN_MASK_PX = 30
@@ -309,8 +309,8 @@ def extra_outline(ev: Evidence, spacing_px: float, holes: bool = True) -> tuple[
     (label ``j + 1`` for hole ``j``), of :data:`MIN_LOOP_AREA_PX` or more; a loop's points
     consecutive, flagged occluded as the outer outline's are (image border, ``ev.box``,
     ``ev.hidden``). Returns the contour and each point's label (N,), or None if there is none."""
-    pieces = other_region_boundaries(ev.mask, MIN_LOOP_AREA_PX)
-    inner = hole_boundaries(ev.mask, MIN_LOOP_AREA_PX) if holes else []
+    _, pieces, inner = mask_boundaries(ev.mask, MIN_LOOP_AREA_PX)
+    inner = inner if holes else []
     if not pieces and not inner:
         return None
     loops = [resample_closed(b + 0.5, max(8, int(round(closed_length(b) / spacing_px))))[0] for b in pieces + inner]

@@ -22,7 +22,7 @@ from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose, turns_about_camera_axes
 from finepose.geometry.viewpoint import icosphere_directions
 from finepose.models.object_model import ObjectModel
-from finepose.render.contour import Contour, contour_from_render, model_contour, pixel_values, tangent_angles
+from finepose.render.contour import Contour, contour_from_render, join_contours, model_contour, pixel_values, tangent_angles
 from finepose.render.renderer import Renderer, default_renderer
 
 # Weights of the appearance terms when ranking starts (``refine(appearance=True)``), against the fit
@@ -518,11 +518,8 @@ def refine(
             except FineposeError:
                 break
             primary, variants = [best_pose], []
-        outline = ev.dense
         pieces = extra_outline(ev, 1.0, holes=False) if whole_outline and mask is not None else None
-        if pieces is not None:
-            outline = Contour(np.vstack([ev.dense.points, pieces[0].points]), np.concatenate([ev.dense.tangents, pieces[0].tangents]),
-                              np.concatenate([ev.dense.occluded, pieces[0].occluded]))
+        outline = join_contours(ev.dense, pieces[0]) if pieces is not None else ev.dense
         dense = ImageEvidence.from_contour(outline, cover_occluded=mask is not None and cover_mask)
         icp = dict(n_points=n_points, prior_sigma=prior, edges=edges if interior_edges else None, photo=photo,
                    box=box if (box_term and mask is None) else None, hidden=ev.hidden)

@@ -46,6 +46,14 @@ class Contour:
         return ~self.occluded
 
 
+def join_contours(*contours: Contour) -> Contour:
+    """Image contours' points one after another (no 3D points): a mask outline of several loops."""
+    if len(contours) == 1:
+        return contours[0]
+    return Contour(np.vstack([c.points for c in contours]), np.concatenate([c.tangents for c in contours]),
+                   np.concatenate([c.occluded for c in contours]))
+
+
 def signed_area(points: np.ndarray) -> float:
     x, y = points[:, 0], points[:, 1]
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
@@ -120,29 +128,28 @@ def _big_enough(c, min_area_px: float) -> bool:
     return cv2.contourArea(c) >= min_area_px and len(c) >= 8
 
 
-def hole_boundaries(mask: np.ndarray, min_area_px: float = 16.0) -> list[np.ndarray]:
-    """Boundary pixels (M, 2) as (column, row) of each hole of at least ``min_area_px`` in the
-    largest region of ``mask`` (a pair of scissors' finger loops): the region's own pixels round
-    the hole, running with negative signed area, so that the tangent turned by -90 deg points out
-    of the region (into the hole) as on the outer boundary."""
+def mask_boundaries(mask: np.ndarray, min_area_px: float = 16.0, what: str = "mask"
+                    ) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+    """Boundary pixels (M, 2) as (column, row), from one two-level contour trace of ``mask``: the
+    largest region's outer boundary (as :func:`_outer_boundary` gives it, running with positive
+    signed area), the outer boundaries of the other regions of at least ``min_area_px`` (pieces of
+    an object that something in front cuts apart; positive too), and the largest region's holes
+    of at least ``min_area_px`` (a pair of scissors' finger loops: the region's own pixels round
+    each hole, running with negative signed area, so that the tangent turned by -90 deg points out
+    of the region, into the hole, as on the outer boundary)."""
     contours, hierarchy, outer = _regions(mask)
+    if outer is None:
+        raise FineposeError(f"{what}: empty mask, no contour")
+    others = [_oriented(contours[i].reshape(-1, 2).astype(np.int64)) for i in range(len(contours))
+              if hierarchy[0, i, 3] < 0 and i != outer and _big_enough(contours[i], min_area_px)]
     holes = []
-    child = hierarchy[0, outer, 2] if outer is not None else -1
+    child = hierarchy[0, outer, 2]
     while child >= 0:
         if _big_enough(contours[child], min_area_px):
             b = contours[child].reshape(-1, 2).astype(np.int64)
             holes.append(b[::-1] if signed_area(b.astype(np.float64)) > 0 else b)
         child = hierarchy[0, child, 0]
-    return holes
-
-
-def other_region_boundaries(mask: np.ndarray, min_area_px: float = 16.0) -> list[np.ndarray]:
-    """Outer boundary pixels (M, 2) as (column, row) of every region of ``mask`` but the largest,
-    of at least ``min_area_px`` (pieces of an object that something in front cuts apart), each
-    running with positive signed area like the largest one's."""
-    contours, hierarchy, outer = _regions(mask)
-    return [_oriented(contours[i].reshape(-1, 2).astype(np.int64)) for i in range(len(contours))
-            if hierarchy[0, i, 3] < 0 and i != outer and _big_enough(contours[i], min_area_px)]
+    return _oriented(contours[outer].reshape(-1, 2).astype(np.int64)), others, holes
 
 
 # How far (px) from something seen in front of it an object's outline counts as hidden.
