@@ -124,6 +124,17 @@ def duck_ape_library(lmo_models, renderer):
     return build_library({k: lmo_models[k] for k in (1, 9)}, renderer, views="ico2")
 
 
+def bar_in_front(mask: np.ndarray, rng: np.random.Generator, half_width_px: int) -> np.ndarray:
+    """(H, W) bool: a vertical bar ``2 * half_width_px`` wide across the whole image, in front of
+    ``mask`` at a column drawn from ``rng`` within the mask's extent (its pixels are what is seen
+    there)."""
+    xs = np.nonzero(mask)[1]
+    cx = int(rng.uniform(xs.min(), xs.max()))
+    bar = np.zeros_like(mask, dtype=bool)
+    bar[:, cx - half_width_px:cx + half_width_px] = True
+    return bar
+
+
 def objects_behind(mask: np.ndarray, free_top: float = 0.25, width_px: int = 15) -> np.ndarray:
     """(H, W) bool: other objects' visible masks bordering ``mask`` all round (a band ``width_px``
     wide) except along its top ``free_top`` of the height, which borders the background."""

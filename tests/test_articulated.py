@@ -238,9 +238,9 @@ def test_articulated_refinement_covers_a_mask_hemmed_in_by_objects_behind_it(obj
     start = Pose(truth.R, truth.t * 1.06 + np.array([4.0, -3.0, 0.0]))
     depth_err = {}
     for cover in (True, False):
-        # The finish without the prior is left out: this is the cover's effect alone.
+        # The finishes without the prior are left out: this is the cover's effect alone.
         est = refine_articulated(res.rgb, camera, m, start, q, mask=mask, occluders=behind, cover_mask=cover, features="none",
-                                 free_finish_rounds=0)
+                                 free_finish_rounds=0, unfaded_finish_rounds=0)
         depth_err[cover] = abs(est.pose.t[2] / truth.t[2] - 1.0)
     assert depth_err[True] < 0.005 and depth_err[False] > 0.02
 
@@ -348,12 +348,40 @@ def test_free_finish_takes_the_fit_the_last_degrees_the_prior_held_back(objects,
     res, _ = render_articulated(renderer, camera, m, truth, q, rgb=True)
     start = perturb_pose(truth, m.diameter_mm, rng, 15.0, 0.1, 0.05)
     q0 = m.perturbed_q(q, rng, 20.0)
-    held = refine_articulated(res.rgb, camera, m, start, q0, mask=res.mask > 0, free_finish_rounds=0)
-    free = refine_articulated(res.rgb, camera, m, start, q0, mask=res.mask > 0)
+    # The unfaded finish (also without the prior) is left out: this is the free finish's effect alone.
+    held = refine_articulated(res.rgb, camera, m, start, q0, mask=res.mask > 0, free_finish_rounds=0, unfaded_finish_rounds=0)
+    free = refine_articulated(res.rgb, camera, m, start, q0, mask=res.mask > 0, unfaded_finish_rounds=0)
     # 1.2 and 0.5 deg (2.6 and 0.6 deg aligning the outer outline alone, before the finger loops)
     assert M.rotation_error_deg(held.pose.R, truth.R) > 1.0
     assert M.rotation_error_deg(free.pose.R, truth.R) < 0.7
     assert free.score > held.score
+
+
+def test_unfaded_finish_takes_in_what_the_faded_fit_left_outside_the_mask(objects, renderer, camera):
+    """A laptop with a bar in front of it (its pixels are the occluders), the start 15 deg / 0.1 /
+    0.05 off and the hinge 20 deg off: the fit stops 12 deg off with part of its silhouette outside
+    the mask, where the residuals that put it there fade (they might be under an occluder); the
+    last rounds with both sides weighed alike (the default ``unfaded_finish_rounds``) pull it in."""
+    from tests.conftest import bar_in_front
+
+    from finepose.evaluate.bench import perturb_pose
+    from finepose.fine.articulated import refine_articulated, render_articulated
+
+    m = objects["laptop"]
+    rng = np.random.default_rng(24)
+    vp = Viewpoint(float(rng.uniform(0, 360)), float(rng.uniform(20, 80)), float(rng.uniform(-30, 30)), 700.0)
+    truth = viewpoint_to_pose(vp, ray=camera.pixel_rays([[320.0, 240.0]])[0])
+    q = {j.name: float(rng.uniform(j.lower + 0.2 * (j.upper - j.lower), j.upper - 0.2 * (j.upper - j.lower))) for j in m.joints}
+    res, _ = render_articulated(renderer, camera, m, truth, q, rgb=True)
+    full = res.mask > 0
+    bar = bar_in_front(full, rng, 6)
+    start = perturb_pose(truth, m.diameter_mm, rng, 15.0, 0.1, 0.05)
+    q0 = m.perturbed_q(q, rng, 20.0)
+    fits = {n: refine_articulated(res.rgb, camera, m, start, q0, mask=full & ~bar, occluders=bar, unfaded_finish_rounds=n)
+            for n in (0, 3)}
+    assert M.rotation_error_deg(fits[0].pose.R, truth.R) > 5.0 and fits[0].score < 0.99
+    assert M.rotation_error_deg(fits[3].pose.R, truth.R) < 1.0 and abs(fits[3].extra["joints"]["hinge"] - q["hinge"]) < np.radians(1.0)
+    assert fits[3].score > fits[0].score
 
 
 def test_tilt_polish_turns_a_flat_ruler_by_its_shading(objects, renderer, camera):

@@ -565,3 +565,32 @@ def test_extra_outline_holds_the_masks_other_pieces_and_holes():
     solid = np.zeros_like(mask)
     solid[40:60, 10:90] = True
     assert extra_outline(gather_evidence(solid, None, 120), 2.0) is None
+
+
+def test_unfaded_finish_takes_the_last_degree_and_waits_for_a_close_fit(renderer, camera, lmo_models):
+    """The ape with a bar in front of it, the start 15 deg / 0.1 / 0.05 off: the fit ends about a
+    degree off, the residuals that put its silhouette outside the mask faded (they might be under
+    something in front); the unfaded finish (default ``unfaded_finish_iterations``), run only once
+    the silhouette covers the mask closely, weighs both sides alike and takes it to the truth. A
+    fit that covers the mask poorly is left as it is."""
+    from tests.conftest import bar_in_front
+
+    from finepose.evaluate.bench import perturb_pose
+
+    ape = lmo_models[1]
+    pts = ape.eval_points()
+    rng = np.random.default_rng(9)
+    vp = Viewpoint(float(rng.uniform(0, 360)), float(rng.uniform(-30, 80)), float(rng.uniform(-30, 30)), 600.0)
+    truth = viewpoint_to_pose(vp, ray=camera.pixel_rays([[320.0, 240.0]])[0])
+    res = renderer.render(camera, [(ape, truth)], rgb=True)
+    full = res.mask > 0
+    bar = bar_in_front(full, rng, 8)
+    start = perturb_pose(truth, ape.diameter_mm, rng, 15.0, 0.1, 0.05)
+    fits = {n: refine(res.rgb, camera, ape, start, mask=full & ~bar, occluders=bar, renderer=renderer, unfaded_finish_iterations=n)
+            for n in (0, 10)}
+    assert M.rotation_error_deg(fits[0].pose.R, truth.R) > 1.0 and M.mspd(fits[0].pose, truth, pts, camera.K) > 0.8
+    assert M.rotation_error_deg(fits[10].pose.R, truth.R) < 0.4 and M.mspd(fits[10].pose, truth, pts, camera.K) < 0.4
+    finish = fits[10].extra["unfaded_finish"]
+    assert finish["iou_after"] > finish["iou_before"] >= 0.9
+    gated = refine(res.rgb, camera, ape, start, mask=full & ~bar, occluders=bar, renderer=renderer, unfaded_finish_min_iou=1.01)
+    assert "unfaded_finish" not in gated.extra

@@ -542,9 +542,10 @@ def refine_articulated(
     cover_mask: bool = True,
     centre_start_below: float = 0.3,
     escape_deg: float = 25.0,
-    escape_below: float = 0.9,
+    escape_below: float = 0.95,
     box_cuts_mask: bool = False,
     whole_outline: bool = True,
+    unfaded_finish_rounds: int = 3,
 ) -> Estimate:
     """Recover the pose and joint values of an articulated ``model`` in ``image`` from an initial
     pose and configuration (default: every joint at 0 or mid-range).
@@ -623,7 +624,8 @@ def refine_articulated(
     polished, replaces the fit if its IoU is still higher (a start whose outline was met at a wrong
     tilt or a flipped lid). Test scenes 215 -> 217, separate set 104 -> 107 (15 deg: 217 / 105;
     35 deg: separate set 104; 15 and 25 deg together: 107; turning the fit instead of the start:
-    no gain; below 0.95: no gain). ``box_cuts_mask``: whether ``box`` may have cut the given
+    no gain; below 0.95: no gain then, one target on the test scenes with the unfaded finish below,
+    which is the default since stop 32). ``box_cuts_mask``: whether ``box`` may have cut the given
     ``mask`` (a crop), so that its outline along the box's sides is flagged occluded as without a
     mask; False (the default): a given mask is the whole visible mask, and a tight box drawn round
     it (``bbox_visib``) would otherwise flag every straight edge along the image axes, letting the
@@ -643,6 +645,18 @@ def refine_articulated(
     a loop with a fragment of the other; all holes as one class, 227 / 110 / 224; the hole points
     matched with the outer outline's, 225 / 110 / 222; holes only in the free finish,
     225 / 110 / 222.)
+
+    ``unfaded_finish_rounds`` (with a mask; 0: off): then that many rounds more from the result,
+    without the prior and with ``outside_falloff`` 0, kept if its silhouette covers the mask
+    better. The fading lets a fit keep part of its silhouette outside the mask (it might be under
+    something in front), and a few fits stop there: a laptop's lid too wide beside a pair of
+    scissors in front of it, IoU 0.92 and 22 deg off; weighed like the others those residuals
+    pull it in (0.998, 0.5 deg). (Both sides alike throughout, ``outside_falloff=0``, lost more
+    rulers than it gained laptops: test scenes 229 -> 226, separate set 112 -> 110.) Synthetic
+    scenes, oracle masks, with ``escape_below`` 0.9 -> 0.95: test scenes 229 -> 230 of 244,
+    separate set 112 -> 113 of 126, fresh sets (seed 99) 221 -> 224 of 249 and (seed 77)
+    233 -> 235 of 250, none lost; 6 rounds: 231 / 112 / 226 / 235; the finish alone (escape
+    below 0.9): 229 / 113 / 224.
     """
     from finepose.fine.ensemble import FEATURES
 
@@ -727,6 +741,12 @@ def refine_articulated(
             fin = _align(image, camera, model, best.pose, best.extra["joints"],
                          **{**args, "init_uncertainty": None, "rounds": free_finish_rounds, "features": "none"})
             if fin.ok and fin.score >= best.score:
+                best = fin
+        if mask is not None and unfaded_finish_rounds > 0 and best.ok:
+            fin = _align(image, camera, model, best.pose, best.extra["joints"],
+                         **{**args, "init_uncertainty": None, "rounds": unfaded_finish_rounds, "features": "none",
+                            "outside_falloff": 0.0})
+            if fin.ok and fin.score > best.score:
                 best = fin
         return best
 

@@ -309,6 +309,8 @@ def refine(
     init_joints: Mapping[str, float] | None = None,
     articulate: bool = True,
     articulated_options: Mapping[str, Any] | None = None,
+    unfaded_finish_iterations: int = 10,
+    unfaded_finish_min_iou: float = 0.9,
 ) -> Estimate:
     """Recover the exact pose of ``model`` in ``image`` from ``init_pose`` by aligning its silhouette
     contour with the object's contour (shape features, PROSAC, LM-ICP).
@@ -399,6 +401,16 @@ def refine(
             oracle masks: LM-O within 5 deg & 5 px 330 -> 331, ADD-S(0.1 d) 346 -> 348 of 353;
             YCB 378 -> 379, 397 -> 397 of 412; separate sets LM-O 179 / 184 of 189 unchanged, YCB
             187 -> 188 / 205 of 214. (A mask in pieces: 15 of LM-O's 355 targets, 7 of them missed.)
+        unfaded_finish_iterations: with a given ``mask``, when the fit's silhouette covers it
+            with an IoU of ``unfaded_finish_min_iou`` or more, this many LM-ICP iterations more
+            from the fit, without the prior on the start and with the residuals that put the
+            silhouette outside the mask weighed like the others (``outside_falloff`` 0: near the
+            truth nothing in front explains them, and their fading leaves the fit short of
+            it); kept if its silhouette covers the mask better (0: off). Synthetic test sets,
+            oracle masks: YCB within 5 deg & 5 px 379 -> 389, ADD-S(0.1 d) 397 -> 400 of 412;
+            LM-O 331 -> 333, 348 -> 347 of 353; separate sets YCB 188 -> 191, 205 -> 205 of 214,
+            LM-O 179 -> 181, 184 -> 185 of 189. Ungated (any IoU) it lost more: YCB 385 / 395,
+            LM-O 332 / 345 (heavily hidden objects and the near-symmetric glue).
         cover_mask: with a mask, its outline pulls the silhouette outwards even along the
             stretches flagged occluded (next to other things seen, or cut by the image border)
             wherever the silhouette leaves the mask uncovered: the object may go on under what
@@ -620,6 +632,16 @@ def refine(
             scored = _fit(renderer, camera, model, pose, ev, edges, n_points)
             info["depth_search"] = {"scale": float(pose.t[2] / best_pose.t[2]), "iou_before": iou_before, "iou_after": iou_after}
             best_pose, best_score, best_contour = pose, scored[0], scored[3]
+    if mask is not None and unfaded_finish_iterations > 0 and best_fit is not None:
+        before = _fit(renderer, camera, model, best_pose, ev, edges, n_points)
+        if before[1] >= unfaded_finish_min_iou:
+            fit = lm_icp(renderer, camera, model, best_pose, dense, max_iterations=unfaded_finish_iterations,
+                         **{**icp, "outside_falloff": 0.0, "prior_sigma": None})
+            total_iters += fit.iterations
+            scored = _fit(renderer, camera, model, fit.pose, ev, edges, n_points)
+            info["unfaded_finish"] = {"iou_before": before[1], "iou_after": scored[1]}
+            if scored[1] > before[1]:
+                best_pose, best_fit, best_score, best_contour = fit.pose, fit, scored[0], scored[3]
     info["init_score"] = init_score[0]
     if best_score < init_score[0] - 0.02:
         # The refinement explains the image worse than where it started: keep the start.
