@@ -632,6 +632,7 @@ def refine(
             scored = _fit(renderer, camera, model, pose, ev, edges, n_points)
             info["depth_search"] = {"scale": float(pose.t[2] / best_pose.t[2]), "iou_before": iou_before, "iou_after": iou_after}
             best_pose, best_score, best_contour = pose, scored[0], scored[3]
+    finish_trace: list[float] = []  # the unfaded finish's iterations, if kept, after the fit's
     if mask is not None and unfaded_finish_iterations > 0 and best_fit is not None:
         before = _fit(renderer, camera, model, best_pose, ev, edges, n_points)
         if before[1] >= unfaded_finish_min_iou:
@@ -641,7 +642,8 @@ def refine(
             scored = _fit(renderer, camera, model, fit.pose, ev, edges, n_points)
             info["unfaded_finish"] = {"iou_before": before[1], "iou_after": scored[1]}
             if scored[1] > before[1]:
-                best_pose, best_fit, best_score, best_contour = fit.pose, fit, scored[0], scored[3]
+                best_pose, best_score, best_contour = fit.pose, scored[0], scored[3]
+                finish_trace = list(fit.error_trace)
     info["init_score"] = init_score[0]
     if best_score < init_score[0] - 0.02:
         # The refinement explains the image worse than where it started: keep the start.
@@ -652,5 +654,5 @@ def refine(
     return Estimate(
         obj_id=model.obj_id, pose=best_pose, score=float(best_score), time_s=time.perf_counter() - t0,
         coarse_pose=None, box=tuple(box) if box is not None else None, re=re, rmse=rmse,
-        iterations=total_iters, error_trace=list(best_fit.error_trace) if best_fit else [], extra=info,
+        iterations=total_iters, error_trace=(list(best_fit.error_trace) + finish_trace) if best_fit else [], extra=info,
     )
