@@ -735,19 +735,18 @@ def refine_articulated(
                     best = est
 
     def polish(best: Estimate) -> Estimate:
-        if mask is not None and tilt_polish_deg > 0 and best.ok:
+        if mask is None:
+            return best
+        if tilt_polish_deg > 0 and best.ok:
             best = _tilt_polish(image, camera, model, best, tilt_polish_deg, tilt_polish_rounds, short)
-        if mask is not None and free_finish_rounds > 0 and best.ok:
-            fin = _align(image, camera, model, best.pose, best.extra["joints"],
-                         **{**args, "init_uncertainty": None, "rounds": free_finish_rounds, "features": "none"})
-            if fin.ok and fin.score >= best.score:
-                best = fin
-        if mask is not None and unfaded_finish_rounds > 0 and best.ok:
-            fin = _align(image, camera, model, best.pose, best.extra["joints"],
-                         **{**args, "init_uncertainty": None, "rounds": unfaded_finish_rounds, "features": "none",
-                            "outside_falloff": 0.0})
-            if fin.ok and fin.score > best.score:
-                best = fin
+        # The finishes from the result, without the prior (and the anchors): the free one kept if
+        # it covers the mask at least as well, the unfaded one (both sides weighed alike) if better.
+        for rounds_, keep_equal, more in ((free_finish_rounds, True, {}), (unfaded_finish_rounds, False, {"outside_falloff": 0.0})):
+            if rounds_ > 0 and best.ok:
+                fin = _align(image, camera, model, best.pose, best.extra["joints"],
+                             **{**args, "init_uncertainty": None, "rounds": rounds_, "features": "none", **more})
+                if fin.ok and (fin.score > best.score or (keep_equal and fin.score == best.score)):
+                    best = fin
         return best
 
     best = polish(best)

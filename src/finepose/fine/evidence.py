@@ -21,6 +21,9 @@ from finepose.render.contour import (Contour, border_flags, closed_length, hidde
 from finepose.render.renderer import Renderer
 
 MIN_MASK_PX = 30
+# A mask's outline counts as cut by the box or the image border within this (px) of it: only
+# where it runs along the border, not where it just touches it.
+CUT_BORDER_PX = 0.6
 # Regions and holes of a mask smaller than this (px) are left out of its outline: a pixel-wide gap
 # comes and goes with a fraction of a pixel's motion.
 MIN_LOOP_AREA_PX = 16.0
@@ -291,9 +294,8 @@ def gather_evidence(mask: np.ndarray, box: tuple[float, float, float, float] | N
         raise FineposeError(f"the object's mask has {int(mask.sum())} pixels (fewer than {MIN_MASK_PX}): too small to align")
     ys, xs = np.nonzero(mask)
     perimeter = int(max(64, 2 * (np.ptp(xs) + np.ptp(ys)) + 8))
-    # Along the box border only where the contour runs on it (a cut), not where it just touches it.
-    dense = mask_contour(mask, perimeter, box=box, border_px=0.6)
-    sampled = mask_contour(mask, n_points, box=box, border_px=0.6)
+    dense = mask_contour(mask, perimeter, box=box, border_px=CUT_BORDER_PX)
+    sampled = mask_contour(mask, n_points, box=box, border_px=CUT_BORDER_PX)
     hidden = None
     if occluders is not None:
         hidden = hidden_region(occluders, mask)  # once for both contours
@@ -315,7 +317,7 @@ def extra_outline(ev: Evidence, spacing_px: float, holes: bool = True) -> tuple[
         return None
     loops = [resample_closed(b + 0.5, max(8, int(round(closed_length(b) / spacing_px))))[0] for b in pieces + inner]
     pts = np.vstack(loops)
-    occluded = border_flags(pts, ev.mask.shape, ev.box, 0.6)
+    occluded = border_flags(pts, ev.mask.shape, ev.box, CUT_BORDER_PX)
     if ev.hidden is not None:
         occluded |= pixel_values(ev.hidden, pts)
     labels = np.repeat([0] * len(pieces) + list(range(1, len(inner) + 1)), [len(p) for p in loops]).astype(float)

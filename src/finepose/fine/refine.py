@@ -516,7 +516,8 @@ def refine(
         prior = (np.radians(r_deg), xy_frac * model.diameter_mm, z_frac * float(init_pose.t[2]))
     init_score = _fit(renderer, camera, model, init_pose, ev, edges, n_points)
     rounds = 1 if mask is not None else max(1, segment_rounds)
-    best_pose, best_fit, best_score, best_contour = init_pose, None, -1.0, None
+    # best_scored: the best pose's _fit (combined score, IoU, edge support, model contour).
+    best_pose, best_fit, best_scored = init_pose, None, (-1.0, 0.0, 0.0, None)
     total_iters = 0
     if hypotheses is None:
         hypotheses = mask is not None
@@ -615,8 +616,8 @@ def refine(
         if rnd == 0:
             info["start"] = k_best
         score = scored[0]
-        if score >= best_score or rnd > 0:
-            best_pose, best_fit, best_score, best_contour = fit.pose, fit, score, scored[3]
+        if score >= best_scored[0] or rnd > 0:
+            best_pose, best_fit, best_scored = fit.pose, fit, scored
         info["round_scores"] = info.get("round_scores", []) + [score]
 
     if mask is not None and depth_profile_px and best_fit is not None and depth_profile_px[0] <= ev.mask.sum() < depth_profile_px[1]:
@@ -624,31 +625,30 @@ def refine(
         if pose is not best_pose:
             scored = _fit(renderer, camera, model, pose, ev, edges, n_points)
             info["depth_profile"] = {"scale": float(pose.t[2] / best_pose.t[2]), "iou_before": iou_before, "iou_after": iou_after}
-            best_pose, best_score, best_contour = pose, scored[0], scored[3]
+            best_pose, best_scored = pose, scored
     if mask is not None and depth_search_frac > 0 and best_fit is not None:
         pose, iou_before, iou_after = depth_search(renderer, camera, model, best_pose, ev.mask, ev.hidden, depth_search_frac,
                                                    min_gain=0.002)
         if pose is not best_pose:
             scored = _fit(renderer, camera, model, pose, ev, edges, n_points)
             info["depth_search"] = {"scale": float(pose.t[2] / best_pose.t[2]), "iou_before": iou_before, "iou_after": iou_after}
-            best_pose, best_score, best_contour = pose, scored[0], scored[3]
+            best_pose, best_scored = pose, scored
     finish_trace: list[float] = []  # the unfaded finish's iterations, if kept, after the fit's
-    if mask is not None and unfaded_finish_iterations > 0 and best_fit is not None:
-        before = _fit(renderer, camera, model, best_pose, ev, edges, n_points)
-        if before[1] >= unfaded_finish_min_iou:
-            fit = lm_icp(renderer, camera, model, best_pose, dense, max_iterations=unfaded_finish_iterations,
-                         **{**icp, "outside_falloff": 0.0, "prior_sigma": None})
-            total_iters += fit.iterations
-            scored = _fit(renderer, camera, model, fit.pose, ev, edges, n_points)
-            info["unfaded_finish"] = {"iou_before": before[1], "iou_after": scored[1]}
-            if scored[1] > before[1]:
-                best_pose, best_score, best_contour = fit.pose, scored[0], scored[3]
-                finish_trace = list(fit.error_trace)
+    if mask is not None and unfaded_finish_iterations > 0 and best_fit is not None and best_scored[1] >= unfaded_finish_min_iou:
+        fit = lm_icp(renderer, camera, model, best_pose, dense, max_iterations=unfaded_finish_iterations,
+                     **{**icp, "outside_falloff": 0.0, "prior_sigma": None})
+        total_iters += fit.iterations
+        scored = _fit(renderer, camera, model, fit.pose, ev, edges, n_points)
+        info["unfaded_finish"] = {"iou_before": best_scored[1], "iou_after": scored[1]}
+        if scored[1] > best_scored[1]:
+            best_pose, best_scored = fit.pose, scored
+            finish_trace = list(fit.error_trace)
     info["init_score"] = init_score[0]
-    if best_score < init_score[0] - 0.02:
+    if best_scored[0] < init_score[0] - 0.02:
         # The refinement explains the image worse than where it started: keep the start.
-        info["rejected_refinement_score"] = best_score
-        best_pose, best_score, best_contour = init_pose, init_score[0], init_score[3]
+        info["rejected_refinement_score"] = best_scored[0]
+        best_pose, best_scored = init_pose, init_score
+    best_score, best_contour = best_scored[0], best_scored[3]
     re, rmse = evidence_re_rmse(best_contour, ev) if best_contour is not None else (float("nan"), float("nan"))
     model = full_model
     return Estimate(
