@@ -586,11 +586,75 @@ def test_unfaded_finish_takes_the_last_degree_and_waits_for_a_close_fit(renderer
     full = res.mask > 0
     bar = bar_in_front(full, rng, 8)
     start = perturb_pose(truth, ape.diameter_mm, rng, 15.0, 0.1, 0.05)
-    fits = {n: refine(res.rgb, camera, ape, start, mask=full & ~bar, occluders=bar, renderer=renderer, unfaded_finish_iterations=n)
-            for n in (0, 10)}
+    # (The shading finish, which alone would take it there too, is left out.)
+    fits = {n: refine(res.rgb, camera, ape, start, mask=full & ~bar, occluders=bar, renderer=renderer, unfaded_finish_iterations=n,
+                      shading_finish_deg=()) for n in (0, 10)}
     assert M.rotation_error_deg(fits[0].pose.R, truth.R) > 1.0 and M.mspd(fits[0].pose, truth, pts, camera.K) > 0.8
     assert M.rotation_error_deg(fits[10].pose.R, truth.R) < 0.4 and M.mspd(fits[10].pose, truth, pts, camera.K) < 0.4
     finish = fits[10].extra["unfaded_finish"]
     assert finish["iou_after"] > finish["iou_before"] >= 0.9
     gated = refine(res.rgb, camera, ape, start, mask=full & ~bar, occluders=bar, renderer=renderer, unfaded_finish_min_iou=1.01)
     assert "unfaded_finish" not in gated.extra
+
+
+def test_shading_residual_needs_no_light_and_no_colours(renderer, camera, lmo_models):
+    """The image departs least from the model lit by the best-fitting light at the true pose:
+    for the duck's colours and for a plain box of an unknown flat colour, under lights the
+    residual is not told of; a few degrees' turn about any axis shows in it. Hidden pixels do not
+    count."""
+    import trimesh
+
+    from finepose.fine.refine import shading_residual
+    from tests.conftest import model_from_trimesh
+
+    box = trimesh.creation.box(extents=(90.0, 60.0, 40.0))
+    plain = model_from_trimesh(box.subdivide().subdivide(), name="plain box")
+    rng = np.random.default_rng(3)
+    for model, colour in ((lmo_models[9], None), (plain, (0.8, 0.35, 0.2))):
+        assert model.has_color == (colour is None)
+        truth = _truth(camera, Viewpoint(35, 40, 10, 600))
+        light = (rng.uniform(-0.6, 0.6), rng.uniform(-0.2, 0.9), 1.0)
+        res = renderer.render(camera, [(model, truth)], rgb=True, light_dir=light, ambient=0.4,
+                              colors=[colour] if colour else None)
+        at_truth = shading_residual(renderer, camera, model, truth, res.rgb)
+        # (The renderer's light is two-sided, |n . l|; the fit's linear: not 0 even at the truth.)
+        assert at_truth < (3.0 if colour is None else 9.0)
+        for axis in np.eye(3):
+            turned = Pose(Rotation.from_rotvec(np.radians(5.0) * axis).as_matrix() @ truth.R, truth.t)
+            assert shading_residual(renderer, camera, model, turned, res.rgb) > 1.15 * at_truth
+        # A stripe painted over the object, then declared hidden: the residual ignores it.
+        painted = res.rgb.copy()
+        ys, xs = np.nonzero(res.mask)
+        stripe = np.zeros(res.mask.shape, bool)
+        stripe[:, int(np.median(xs)) - 6:int(np.median(xs)) + 6] = True
+        painted[stripe] = (0, 255, 0)
+        assert shading_residual(renderer, camera, model, truth, painted) > at_truth + 5.0
+        assert shading_residual(renderer, camera, model, truth, painted, hidden=stripe) == pytest.approx(at_truth, abs=1.0)
+
+
+def test_shading_finish_turns_what_the_outline_leaves(renderer, camera, lmo_models):
+    """The ape under a light from the side, the start turned 5 deg about the axis (of 12) that
+    keeps its silhouette best (IoU 0.98 with the mask): the contour fit stays ~5 deg off; the
+    shading finish (the default ``shading_finish_deg``) aligns the fit turned 6 deg about the axis
+    whose turn keeps the outline best and keeps it, its shading explained by one light 5% better
+    or more: within 1.5 deg. Gated off (``shading_finish_min_iou`` above 1) it runs nothing."""
+    from finepose.fine.refine import local_rotation_starts
+
+    ape = lmo_models[1]
+    pts = ape.eval_points()
+    rng = np.random.default_rng(10)
+    vp = Viewpoint(float(rng.uniform(0, 360)), float(rng.uniform(-30, 80)), float(rng.uniform(-30, 30)), 900.0)
+    truth = viewpoint_to_pose(vp, ray=camera.pixel_rays([[320.0, 240.0]])[0])
+    light = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.2, 0.9), 1.0])
+    res = renderer.render(camera, [(ape, truth)], rgb=True, light_dir=light, ambient=float(rng.uniform(0.25, 0.6)))
+    mask = res.mask > 0
+    iou, start = local_rotation_starts(renderer, camera, ape.proxy(), truth, mask, None, (5.0,), 1)[0]
+    assert iou > 0.97
+    kw = dict(mask=mask, renderer=renderer, hypotheses=False, local_search_deg=())
+    fits = {d: refine(res.rgb, camera, ape, start, shading_finish_deg=d, **kw) for d in ((), (6.0,))}
+    assert M.rotation_error_deg(fits[()].pose.R, truth.R) > 3.0
+    assert M.rotation_error_deg(fits[(6.0,)].pose.R, truth.R) < 1.5 and M.mspd(fits[(6.0,)].pose, truth, pts, camera.K) < 1.0
+    finish = fits[(6.0,)].extra["shading_finish"]
+    assert finish["kept"] and finish["residual_probe"] < 0.95 * finish["residual_before"]
+    assert "shading_finish" not in fits[()].extra
+    assert "shading_finish" not in refine(res.rgb, camera, ape, start, shading_finish_min_iou=1.01, **kw).extra

@@ -423,6 +423,21 @@ class EdgeMap:
         return float(hit.mean())
 
 
+def lambertian_fit(colours: np.ndarray, normals: np.ndarray, albedo: np.ndarray | None = None) -> np.ndarray:
+    """The colours (N, 3) that one light best explains at surface points of camera-frame
+    ``normals`` (N, 3) seen as ``colours`` (N, 3): ``albedo * (a + n . L)`` with the ambient ``a``
+    and the light ``L`` shared by the three channels and fitted by least squares for ``albedo``
+    (N, 3, a model's colours); for a model without colours (``albedo`` None), whose one albedo is
+    unknown, ``a_c + n . L_c`` per channel."""
+    B = np.column_stack([np.ones(len(normals)), normals])
+    if albedo is None:
+        sol, *_ = np.linalg.lstsq(B, colours, rcond=None)
+        return np.clip(B @ sol, 0.0, None)
+    A = np.concatenate([albedo[:, c:c + 1] * B for c in range(3)])
+    sol, *_ = np.linalg.lstsq(A, np.concatenate([colours[:, c] for c in range(3)]), rcond=None)
+    return albedo * np.clip(B @ sol, 0.0, None)[:, None]
+
+
 class PhotoImage:
     """The image blurred (``sigma_px``) as float RGB with its spatial gradients, sampled with
     bilinear interpolation: the photometric evidence for models with colours. ``window = (x0, y0,

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from finepose.fine.evidence import lambertian_fit
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose, rotation_exp, rotation_log
 from finepose.models.object_model import ObjectModel
@@ -361,13 +362,8 @@ def lm_icp(
             puv0, _, _ = project_with_jacobian(camera, pose, Ph3, False)
             col, _, _ = photo.sample(puv0)
             alb = sil.photo_albedo
-            # Lambertian illumination fitted at the current pose, then held:
-            # colour = albedo * (ambient + n . L), linear in (ambient, L) over all three channels.
-            nrm = sil.photo_normal
-            A = np.concatenate([alb[:, c:c + 1] * np.column_stack([np.ones(len(nrm)), nrm]) for c in range(3)])
-            sol, *_ = np.linalg.lstsq(A, np.concatenate([col[:, c] for c in range(3)]), rcond=None)
-            shade = np.clip(sol[0] + nrm @ sol[1:], 0.0, None)
-            pred = alb * shade[:, None]
+            # Lambertian illumination fitted at the current pose, then held.
+            pred = lambertian_fit(col, sil.photo_normal, alb)
 
             def photo_term(p, want_J=True, Ph3=Ph3, pred=pred):
                 puv, pJ, _ = project_with_jacobian(camera, p, Ph3, want_J)

@@ -14,7 +14,8 @@ from finepose.estimate import Estimate
 from finepose.evaluate.metrics import contour_re_rmse
 from finepose.fine.ensemble import FEATURES, SOURCES, ensemble_matches, prosac_inliers, source_matches
 from finepose.fine.evidence import (
-    SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, extra_outline, gather_evidence, segment_object, sobel_xy,
+    SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, extra_outline, gather_evidence, lambertian_fit, segment_object,
+    sobel_xy,
 )
 from finepose.fine.features import Matches
 from finepose.fine.lm_icp import ImageEvidence, IcpResult, lm_icp
@@ -29,6 +30,12 @@ from finepose.render.renderer import Renderer, default_renderer
 # score's 1 (measured on real LM-O, box tier: see :class:`~finepose.coarse.estimator.PipelineEstimator`).
 SHADING_RANK_WEIGHT = 0.25
 GRADIENT_RANK_WEIGHT = 1.0
+# The shading finish (``refine(shading_finish_deg=...)``): LM-ICP iterations per probe, the share by
+# which a probe must lower the shading residual to replace the fit, and how much less of the mask
+# (IoU) its silhouette may cover than the fit's.
+SHADING_FINISH_ITERATIONS = 6
+SHADING_FINISH_GAIN = 0.05
+SHADING_FINISH_IOU_SLACK = 0.01
 
 
 def window_iou(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarray | None = None) -> float:
@@ -171,6 +178,34 @@ def _colour_render(renderer, camera, model, pose):
     return renderer.render_window(camera, model, pose, margin_px=4, rgb=True)
 
 
+def shading_residual(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, image: np.ndarray,
+                     hidden: np.ndarray | None = None, mask: np.ndarray | None = None) -> float:
+    """How far ``image`` (H, W, 3) departs from the model at ``pose`` lit by the one Lambertian
+    light that explains it best (:func:`~finepose.fine.evidence.lambertian_fit`: the model's
+    colours, or one unknown albedo for a model without): the RMS over the silhouette's pixels (its
+    outermost pixel ring left out, and those in ``hidden`` unless also in ``mask``) of the mean
+    absolute difference over the channels (0-255 units). Unlike :func:`shading_agreement`, which
+    assumes a light, it needs no idea where the light comes from: a pose turned a few degrees
+    about an axis the outline hardly shows keeps its silhouette but not its pattern of light and
+    shade. inf when fewer than 12 pixels are seen."""
+    import cv2
+
+    res, (x0, y0) = renderer.render_window(camera, model, pose, margin_px=2, rgb=True, ambient=1.0, normals=True)
+    H, W = image.shape[:2]
+    ys, xs = np.nonzero(cv2.erode((res.mask > 0).astype(np.uint8), np.ones((3, 3), np.uint8)))
+    X, Y = xs + x0, ys + y0
+    seen = (X >= 0) & (Y >= 0) & (X < W) & (Y < H)
+    if hidden is not None:
+        seen[seen] = ~hidden[Y[seen], X[seen]] | (mask[Y[seen], X[seen]] if mask is not None else False)
+    if seen.sum() < 12:
+        return float("inf")
+    ys, xs, X, Y = ys[seen], xs[seen], X[seen], Y[seen]
+    colours = image[Y, X].astype(np.float64)
+    albedo = res.rgb[ys, xs].astype(np.float64) if model.has_color else None
+    pred = lambertian_fit(colours, res.normals[ys, xs].astype(np.float64), albedo)
+    return float(np.sqrt(np.mean(np.abs(colours - pred).mean(axis=1) ** 2)))
+
+
 def render_shading_agreement(res, offset: tuple[int, int], image: np.ndarray) -> float:
     """:func:`shading_agreement` of a colour render already made (``res`` with ``rgb``, its top-left
     pixel at ``offset`` in ``image``): the lightness correlation inside its silhouette."""
@@ -311,6 +346,9 @@ def refine(
     articulated_options: Mapping[str, Any] | None = None,
     unfaded_finish_iterations: int = 10,
     unfaded_finish_min_iou: float = 0.9,
+    shading_finish_deg: Sequence[float] = (6.0,),
+    shading_finish_keep: int = 1,
+    shading_finish_min_iou: float = 0.9,
 ) -> Estimate:
     """Recover the exact pose of ``model`` in ``image`` from ``init_pose`` by aligning its silhouette
     contour with the object's contour (shape features, PROSAC, LM-ICP).
@@ -411,6 +449,24 @@ def refine(
             LM-O 331 -> 333, 348 -> 347 of 353; separate sets YCB 188 -> 191, 205 -> 205 of 214,
             LM-O 179 -> 181, 184 -> 185 of 189. Ungated (any IoU) it lost more: YCB 385 / 395,
             LM-O 332 / 345 (heavily hidden objects and the near-symmetric glue).
+        shading_finish_deg, shading_finish_keep, shading_finish_min_iou: with a given ``mask``,
+            once the fit (the unfaded finish's included) covers it with an IoU of
+            ``shading_finish_min_iou`` or more, the fit turned by each of these angles about 12
+            axes, the ``shading_finish_keep`` turns whose silhouettes overlap the mask best aligned
+            for ``SHADING_FINISH_ITERATIONS`` LM-ICP iterations on the outline alone (unfaded, no
+            prior), and the probe that the image's shading departs from least
+            (:func:`shading_residual`: the model lit by the one light that explains the image best)
+            replaces the fit if it departs at least ``SHADING_FINISH_GAIN`` (5%) less and its
+            silhouette covers the mask within ``SHADING_FINISH_IOU_SLACK`` (0.01) of the fit's IoU;
+            () turns it off. A turn about an axis the outline hardly shows keeps the silhouette,
+            not the light and shade across the surface. Synthetic test sets, oracle masks, against
+            the same code without it: LM-O within 5 deg & 5 px 334 -> 336, ADD-S(0.1 d) 347 -> 349
+            of 353; YCB 389 -> 390 (two gained, one lost), 400 -> 400 of 412; separate sets LM-O
+            182 -> 183, 185 -> 186 of 189, YCB 191 -> 191, 205 -> 205 of 214. About 0.05 s per
+            object (paired in one process on 46 LM-O and 56 YCB targets: median 0.23 -> 0.28 s and
+            0.23 -> 0.29 s, mean +11% and +15%). Two probes: LM-O the same, YCB 389 / 400; wider
+            (5 and 10 deg, 4 probes of 8 iterations, the photometric term in their alignment):
+            LM-O 337 / 348, YCB 388 / 402, at ~50% more time.
         cover_mask: with a mask, its outline pulls the silhouette outwards even along the
             stretches flagged occluded (next to other things seen, or cut by the image border)
             wherever the silhouette leaves the mask uncovered: the object may go on under what
@@ -451,7 +507,9 @@ def refine(
         ``start`` (which start won: the given ones, the restarts, the local search's, counted in
         that order), ``restarts_tried`` (when the restart hypotheses ran), ``local_search_tried``
         (when the local search ran),
-        ``depth_profile`` and ``depth_search`` (scale and IoU before / after, when they moved the pose), ``init_score``
+        ``depth_profile`` and ``depth_search`` (scale and IoU before / after, when they moved the pose),
+        ``unfaded_finish`` (IoU before / after) and ``shading_finish`` (the shading residual before and
+        of the best probe, and whether it was kept) when they ran, ``init_score``
         and the feature ``matches`` kept per source.
     """
     from finepose.models.articulated import ArticulatedModel
@@ -643,6 +701,27 @@ def refine(
         if scored[1] > best_scored[1]:
             best_pose, best_scored = fit.pose, scored
             finish_trace = list(fit.error_trace)
+    if mask is not None and shading_finish_deg and best_fit is not None and best_scored[1] >= shading_finish_min_iou:
+        base = shading_residual(renderer, camera, model, best_pose, image, ev.hidden, ev.mask)
+        probe = None  # (residual, alignment, its _fit) of the best probe
+        turns = local_rotation_starts(renderer, camera, model, best_pose, ev.mask, ev.hidden, shading_finish_deg, shading_finish_keep)
+        for _, start in turns:
+            # On the outline alone: the shading residual judges, it does not pull.
+            fit = lm_icp(renderer, camera, model, start, dense, max_iterations=SHADING_FINISH_ITERATIONS,
+                         **{**icp, "outside_falloff": 0.0, "prior_sigma": None, "photo": None})
+            total_iters += fit.iterations
+            scored = _fit(renderer, camera, model, fit.pose, ev, edges, n_points)
+            if scored[1] < best_scored[1] - SHADING_FINISH_IOU_SLACK:
+                continue
+            res = shading_residual(renderer, camera, model, fit.pose, image, ev.hidden, ev.mask)
+            if probe is None or res < probe[0]:
+                probe = (res, fit, scored)
+        info["shading_finish"] = {"fit_iou": best_scored[1], "turn_iou": turns[0][0] if turns else None,
+                                  "residual_before": base, "residual_probe": probe[0] if probe else None,
+                                  "kept": bool(probe and probe[0] < (1.0 - SHADING_FINISH_GAIN) * base)}
+        if info["shading_finish"]["kept"]:
+            best_pose, best_scored = probe[1].pose, probe[2]
+            finish_trace += list(probe[1].error_trace)
     info["init_score"] = init_score[0]
     if best_scored[0] < init_score[0] - 0.02:
         # The refinement explains the image worse than where it started: keep the start.
