@@ -704,7 +704,9 @@ def refine(
     if mask is not None and shading_finish_deg and best_fit is not None and best_scored[1] >= shading_finish_min_iou:
         base = shading_residual(renderer, camera, model, best_pose, image, ev.hidden, ev.mask)
         probe = None  # (residual, alignment, its _fit) of the best probe
-        turns = local_rotation_starts(renderer, camera, model, best_pose, ev.mask, ev.hidden, shading_finish_deg, shading_finish_keep)
+        # (Too few pixels seen to judge the shading: no probes.)
+        turns = local_rotation_starts(renderer, camera, model, best_pose, ev.mask, ev.hidden, shading_finish_deg,
+                                      shading_finish_keep) if np.isfinite(base) else []
         for _, start in turns:
             # On the outline alone: the shading residual judges, it does not pull.
             fit = lm_icp(renderer, camera, model, start, dense, max_iterations=SHADING_FINISH_ITERATIONS,
