@@ -658,3 +658,32 @@ def test_shading_finish_turns_what_the_outline_leaves(renderer, camera, lmo_mode
     assert finish["kept"] and finish["residual_probe"] < 0.95 * finish["residual_before"]
     assert "shading_finish" not in fits[()].extra
     assert "shading_finish" not in refine(res.rgb, camera, ape, start, shading_finish_min_iou=1.01, **kw).extra
+
+
+def test_shading_depth_probe_refits_held_depths_for_small_plain_objects(renderer, camera, lmo_models):
+    """``depth_refits`` holds each refit at its depth (2, 4, 6% nearer and farther) while the rest
+    follows; the shading depth probe runs them for a small mask of a model without colours only,
+    and leaves a right fit as it is (no refit explains the shading 3% better)."""
+    import trimesh
+
+    from finepose.fine.refine import depth_refits
+    from tests.conftest import model_from_trimesh
+
+    box = model_from_trimesh(trimesh.creation.box(extents=(75.0, 90.0, 54.0)).subdivide().subdivide(), name="plain brick")
+    truth = _truth(camera, Viewpoint(40, 35, 10, 1200))
+    res = renderer.render(camera, [(box, truth)], rgb=True, light_dir=(0.5, 0.3, 1.0), ambient=0.4, colors=[(0.8, 0.3, 0.2)])
+    mask = res.mask > 0
+    assert mask.sum() < 2500
+    ev = gather_evidence(mask, None, 120)
+    refits = depth_refits(renderer, camera, box, truth, ImageEvidence.from_contour(ev.dense))
+    scales = [p.t[2] / truth.t[2] for p in refits]
+    np.testing.assert_allclose(scales, np.exp([-0.02, 0.02, -0.04, 0.04, -0.06, 0.06]), rtol=2e-3)
+    kw = dict(mask=mask, renderer=renderer)
+    est = refine(res.rgb, camera, box, truth, **kw)
+    assert est.extra["shading_depth"]["kept"] is False
+    assert M.rotation_error_deg(est.pose.R, truth.R) < 1.0 and abs(est.pose.t[2] / truth.t[2] - 1) < 0.005
+    assert "shading_depth" not in refine(res.rgb, camera, box, truth, shading_depth_px=0, **kw).extra
+    assert "shading_depth" not in refine(res.rgb, camera, box, truth, shading_depth_px=int(mask.sum()), **kw).extra
+    duck = lmo_models[9]
+    dres = renderer.render(camera, [(duck, truth)], rgb=True)
+    assert "shading_depth" not in refine(dres.rgb, camera, duck, truth, mask=dres.mask > 0, renderer=renderer).extra

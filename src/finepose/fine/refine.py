@@ -36,6 +36,9 @@ GRADIENT_RANK_WEIGHT = 1.0
 SHADING_FINISH_ITERATIONS = 6
 SHADING_FINISH_GAIN = 0.05
 SHADING_FINISH_IOU_SLACK = 0.01
+# The shading depth probe (``refine(shading_depth_px=...)``): the same two for its depth refits.
+SHADING_DEPTH_GAIN = 0.03
+SHADING_DEPTH_IOU_SLACK = 0.005
 
 
 def window_iou(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarray | None = None) -> float:
@@ -91,6 +94,23 @@ def depth_search(renderer: Renderer, camera: Camera, model: ObjectModel, pose: P
     return Pose(pose.R, pose.t * f_best), base, iou_best
 
 
+def depth_refits(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, evidence: ImageEvidence,
+                 hidden: np.ndarray | None = None, fracs: Sequence[float] = (0.02, 0.04, 0.06),
+                 iterations: int = 15) -> list[Pose]:
+    """``pose`` refitted (LM-ICP against ``evidence`` for ``iterations`` rounds, a tight prior on
+    the depth, loose on the rest) with its depth held at ``pose``'s scaled by ``exp(-f)`` and
+    ``exp(f)`` for each ``f`` in ``fracs``: the rotation and the sideways position follow each
+    depth (on a small object a fit can trade a few percent of depth for a slight turn at nearly the
+    same outline)."""
+    out = []
+    for f in fracs:
+        for sign in (-1.0, 1.0):
+            start = Pose(pose.R, pose.t * np.exp(sign * f))
+            out.append(lm_icp(renderer, camera, model, start, evidence, max_iterations=iterations, hidden=hidden,
+                              prior_sigma=(0.5, 0.5 * model.diameter_mm, 5e-4 * float(start.t[2]))).pose)
+    return out
+
+
 def depth_profile(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, evidence: ImageEvidence,
                   mask: np.ndarray, hidden: np.ndarray | None = None, fracs: Sequence[float] = (0.02, 0.04, 0.06),
                   iterations: int = 15, min_iou: float = 0.95, min_gain: float = 0.002) -> tuple[Pose, float, float]:
@@ -105,14 +125,10 @@ def depth_profile(renderer: Renderer, camera: Camera, model: ObjectModel, pose: 
     ``pose``, IoU at the result)."""
     base = silhouette_iou(renderer, camera, model, pose, mask, hidden)
     best, best_iou = pose, base
-    for f in fracs:
-        for sign in (-1.0, 1.0):
-            start = Pose(pose.R, pose.t * np.exp(sign * f))
-            fit = lm_icp(renderer, camera, model, start, evidence, max_iterations=iterations, hidden=hidden,
-                         prior_sigma=(0.5, 0.5 * model.diameter_mm, 5e-4 * float(start.t[2])))
-            v = silhouette_iou(renderer, camera, model, fit.pose, mask, hidden)
-            if v > best_iou:
-                best, best_iou = fit.pose, v
+    for refit in depth_refits(renderer, camera, model, pose, evidence, hidden, fracs, iterations):
+        v = silhouette_iou(renderer, camera, model, refit, mask, hidden)
+        if v > best_iou:
+            best, best_iou = refit, v
     if best_iou < min_iou or best_iou <= base + min_gain:
         return pose, base, base
     return best, base, best_iou
@@ -349,6 +365,7 @@ def refine(
     shading_finish_deg: Sequence[float] = (6.0,),
     shading_finish_keep: int = 1,
     shading_finish_min_iou: float = 0.9,
+    shading_depth_px: int = 2500,
 ) -> Estimate:
     """Recover the exact pose of ``model`` in ``image`` from ``init_pose`` by aligning its silhouette
     contour with the object's contour (shape features, PROSAC, LM-ICP).
@@ -467,6 +484,20 @@ def refine(
             0.23 -> 0.29 s, mean +11% and +15%). Two probes: LM-O the same, YCB 389 / 400; wider
             (5 and 10 deg, 4 probes of 8 iterations, the photometric term in their alignment):
             LM-O 337 / 348, YCB 388 / 402, at ~50% more time.
+        shading_depth_px: with a given ``mask`` of fewer pixels than this and a model without
+            colours, once the fit covers the mask with an IoU of ``shading_finish_min_iou`` or
+            more, the fit refitted with its depth held 2, 4 and 6% nearer and farther
+            (:func:`depth_refits`), and the refit whose shading the one best light explains best
+            (:func:`shading_residual`) replaces it if its residual is ``SHADING_DEPTH_GAIN`` (3%)
+            lower and its IoU within ``SHADING_DEPTH_IOU_SLACK`` (0.005) of the fit's; 0: off. A
+            small plain box 1 m off (30-40 px) shows nearly the same outline 4% nearer and turned a
+            few degrees; its faces' shading does not (:func:`depth_profile` picks by the IoU, which
+            cannot tell them). Models with colours are left out: LM-ICP's photometric term holds
+            them already, and on two heavily hidden LM-O objects the residual over their few
+            visible pixels picked wrong (LM-O 336 -> 335 within 5 deg & 5 px, 349 -> 348 ADD-S
+            with them in). Synthetic YCB test set, oracle masks: ADD-S(0.1 d) 400 -> 404 of 412,
+            within 5 deg & 5 px 390 -> 391 (five gained, none lost); separate set 205 / 191 of 214
+            unchanged (one ADD-S target gained, one lost). About 0.1 s where it runs.
         cover_mask: with a mask, its outline pulls the silhouette outwards even along the
             stretches flagged occluded (next to other things seen, or cut by the image border)
             wherever the silhouette leaves the mask uncovered: the object may go on under what
@@ -509,7 +540,8 @@ def refine(
         (when the local search ran),
         ``depth_profile`` and ``depth_search`` (scale and IoU before / after, when they moved the pose),
         ``unfaded_finish`` (IoU before / after) and ``shading_finish`` (the shading residual before and
-        of the best probe, and whether it was kept) when they ran, ``init_score``
+        of the best probe, and whether it was kept) and ``shading_depth`` (likewise, and the depth
+        scale of a kept refit) when they ran, ``init_score``
         and the feature ``matches`` kept per source.
     """
     from finepose.models.articulated import ArticulatedModel
@@ -724,6 +756,22 @@ def refine(
         if info["shading_finish"]["kept"]:
             best_pose, best_scored = probe[1].pose, probe[2]
             finish_trace += list(probe[1].error_trace)
+    if (mask is not None and shading_depth_px and not model.has_color and best_fit is not None
+            and best_scored[1] >= shading_finish_min_iou and ev.mask.sum() < shading_depth_px):
+        base = shading_residual(renderer, camera, model, best_pose, image, ev.hidden, ev.mask)
+        probe = None  # (residual, pose, its _fit) of the best depth refit
+        for refit in (depth_refits(renderer, camera, model, best_pose, dense, ev.hidden) if np.isfinite(base) else []):
+            scored = _fit(renderer, camera, model, refit, ev, edges, n_points)
+            if scored[1] < best_scored[1] - SHADING_DEPTH_IOU_SLACK:
+                continue
+            res = shading_residual(renderer, camera, model, refit, image, ev.hidden, ev.mask)
+            if probe is None or res < probe[0]:
+                probe = (res, refit, scored)
+        info["shading_depth"] = {"residual_before": base, "residual_probe": probe[0] if probe else None,
+                                 "kept": bool(probe and probe[0] < (1.0 - SHADING_DEPTH_GAIN) * base)}
+        if info["shading_depth"]["kept"]:
+            info["shading_depth"]["scale"] = float(probe[1].t[2] / best_pose.t[2])
+            best_pose, best_scored = probe[1], probe[2]
     info["init_score"] = init_score[0]
     if best_scored[0] < init_score[0] - 0.02:
         # The refinement explains the image worse than where it started: keep the start.
