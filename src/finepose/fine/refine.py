@@ -733,45 +733,50 @@ def refine(
         if scored[1] > best_scored[1]:
             best_pose, best_scored = fit.pose, scored
             finish_trace = list(fit.error_trace)
-    if mask is not None and shading_finish_deg and best_fit is not None and best_scored[1] >= shading_finish_min_iou:
-        base = shading_residual(renderer, camera, model, best_pose, image, ev.hidden, ev.mask)
-        probe = None  # (residual, alignment, its _fit) of the best probe
-        # (Too few pixels seen to judge the shading: no probes.)
-        turns = local_rotation_starts(renderer, camera, model, best_pose, ev.mask, ev.hidden, shading_finish_deg,
-                                      shading_finish_keep) if np.isfinite(base) else []
-        for _, start in turns:
+    def shading_choice(candidates, iou_slack: float):
+        """Of candidate (pose, error trace) pairs, the one whose shading one light explains best
+        among those whose silhouette covers the mask within ``iou_slack`` of the fit's IoU, as
+        (residual, pose, trace, its _fit), or None."""
+        best = None
+        for pose, trace in candidates:
+            scored = _fit(renderer, camera, model, pose, ev, edges, n_points)
+            if scored[1] < best_scored[1] - iou_slack:
+                continue
+            res = shading_residual(renderer, camera, model, pose, image, ev.hidden, ev.mask)
+            if best is None or res < best[0]:
+                best = (res, pose, trace, scored)
+        return best
+
+    def shading_probes():
+        nonlocal total_iters
+        for _, start in local_rotation_starts(renderer, camera, model, best_pose, ev.mask, ev.hidden, shading_finish_deg,
+                                              shading_finish_keep):
             # On the outline alone: the shading residual judges, it does not pull.
             fit = lm_icp(renderer, camera, model, start, dense, max_iterations=SHADING_FINISH_ITERATIONS,
                          **{**icp, "outside_falloff": 0.0, "prior_sigma": None, "photo": None})
             total_iters += fit.iterations
-            scored = _fit(renderer, camera, model, fit.pose, ev, edges, n_points)
-            if scored[1] < best_scored[1] - SHADING_FINISH_IOU_SLACK:
-                continue
-            res = shading_residual(renderer, camera, model, fit.pose, image, ev.hidden, ev.mask)
-            if probe is None or res < probe[0]:
-                probe = (res, fit, scored)
-        info["shading_finish"] = {"fit_iou": best_scored[1], "turn_iou": turns[0][0] if turns else None,
-                                  "residual_before": base, "residual_probe": probe[0] if probe else None,
-                                  "kept": bool(probe and probe[0] < (1.0 - SHADING_FINISH_GAIN) * base)}
-        if info["shading_finish"]["kept"]:
-            best_pose, best_scored = probe[1].pose, probe[2]
-            finish_trace += list(probe[1].error_trace)
-    if (mask is not None and shading_depth_px and not model.has_color and best_fit is not None
-            and best_scored[1] >= shading_finish_min_iou and ev.mask.sum() < shading_depth_px):
-        base = shading_residual(renderer, camera, model, best_pose, image, ev.hidden, ev.mask)
-        probe = None  # (residual, pose, its _fit) of the best depth refit
-        for refit in (depth_refits(renderer, camera, model, best_pose, dense, ev.hidden) if np.isfinite(base) else []):
-            scored = _fit(renderer, camera, model, refit, ev, edges, n_points)
-            if scored[1] < best_scored[1] - SHADING_DEPTH_IOU_SLACK:
-                continue
-            res = shading_residual(renderer, camera, model, refit, image, ev.hidden, ev.mask)
-            if probe is None or res < probe[0]:
-                probe = (res, refit, scored)
-        info["shading_depth"] = {"residual_before": base, "residual_probe": probe[0] if probe else None,
-                                 "kept": bool(probe and probe[0] < (1.0 - SHADING_DEPTH_GAIN) * base)}
-        if info["shading_depth"]["kept"]:
-            info["shading_depth"]["scale"] = float(probe[1].t[2] / best_pose.t[2])
-            best_pose, best_scored = probe[1], probe[2]
+            yield fit.pose, fit.error_trace
+
+    # Both shading steps: with a mask the fit (as it stands then) covers closely; a fit whose shading
+    # cannot be judged (too few pixels seen, an infinite residual) gets no candidates.
+    residual = None  # the shading residual at best_pose, once known
+    for step, wanted, candidates, slack, gain in (
+            ("shading_finish", bool(shading_finish_deg), shading_probes, SHADING_FINISH_IOU_SLACK, SHADING_FINISH_GAIN),
+            ("shading_depth", bool(shading_depth_px) and not model.has_color and ev.mask.sum() < shading_depth_px,
+             lambda: ((p, []) for p in depth_refits(renderer, camera, model, best_pose, dense, ev.hidden)),
+             SHADING_DEPTH_IOU_SLACK, SHADING_DEPTH_GAIN)):
+        if not (wanted and mask is not None and best_fit is not None and best_scored[1] >= shading_finish_min_iou):
+            continue
+        if residual is None:
+            residual = shading_residual(renderer, camera, model, best_pose, image, ev.hidden, ev.mask)
+        probe = shading_choice(candidates(), slack) if np.isfinite(residual) else None
+        kept = probe is not None and probe[0] < (1.0 - gain) * residual
+        info[step] = {"residual_before": residual, "residual_probe": probe[0] if probe else None, "kept": kept}
+        if kept:
+            if step == "shading_depth":
+                info[step]["scale"] = float(probe[1].t[2] / best_pose.t[2])
+            residual, best_pose, best_scored = probe[0], probe[1], probe[3]
+            finish_trace += list(probe[2])
     info["init_score"] = init_score[0]
     if best_scored[0] < init_score[0] - 0.02:
         # The refinement explains the image worse than where it started: keep the start.
