@@ -600,8 +600,8 @@ def test_unfaded_finish_takes_the_last_degree_and_waits_for_a_close_fit(renderer
 def test_shading_residual_needs_no_light_and_no_colours(renderer, camera, lmo_models):
     """The image departs least from the model lit by the best-fitting light at the true pose:
     for the duck's colours and for a plain box of an unknown flat colour, under lights the
-    residual is not told of; a few degrees' turn about any axis shows in it. Hidden pixels do not
-    count."""
+    residual is not told of; a few degrees' turn about any axis shows in it. Hidden pixels, and
+    with a mask the pixels outside it, do not count."""
     import trimesh
 
     from finepose.fine.refine import shading_residual
@@ -630,6 +630,10 @@ def test_shading_residual_needs_no_light_and_no_colours(renderer, camera, lmo_mo
         painted[stripe] = (0, 255, 0)
         assert shading_residual(renderer, camera, model, truth, painted) > at_truth + 5.0
         assert shading_residual(renderer, camera, model, truth, painted, hidden=stripe) == pytest.approx(at_truth, abs=1.0)
+        # With the object's mask, only its pixels count: something in front that no occluder mask
+        # tells of (the stripe outside the mask) is left out too.
+        visible = (res.mask > 0) & ~stripe
+        assert shading_residual(renderer, camera, model, truth, painted, mask=visible) == pytest.approx(at_truth, abs=1.0)
 
 
 def test_shading_finish_turns_what_the_outline_leaves(renderer, camera, lmo_models):

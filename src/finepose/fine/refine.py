@@ -199,8 +199,11 @@ def shading_residual(renderer: Renderer, camera: Camera, model: ObjectModel, pos
     """How far ``image`` (H, W, 3) departs from the model at ``pose`` lit by the one Lambertian
     light that explains it best (:func:`~finepose.fine.evidence.lambertian_fit`: the model's
     colours, or one unknown albedo for a model without): the RMS over the silhouette's pixels (its
-    outermost pixel ring left out, and those in ``hidden`` unless also in ``mask``) of the mean
-    absolute difference over the channels (0-255 units). Unlike :func:`shading_agreement`, which
+    outermost pixel ring left out; with the object's ``mask`` (H, W bool) only those in it, else
+    not those in ``hidden``) of the mean absolute difference over the channels (0-255 units).
+    Inside the mask only: what covers the object there is not the object, whether or not an
+    occluder mask tells of it (synthetic test sets, oracle masks, against the silhouette's pixels
+    outside ``hidden``: 5 deg & 5 px YCB 390 -> 392 of 412, LM-O 337 -> 337 of 353). Unlike :func:`shading_agreement`, which
     assumes a light, it needs no idea where the light comes from: a pose turned a few degrees
     about an axis the outline hardly shows keeps its silhouette but not its pattern of light and
     shade. inf when fewer than 12 pixels are seen."""
@@ -211,8 +214,10 @@ def shading_residual(renderer: Renderer, camera: Camera, model: ObjectModel, pos
     ys, xs = np.nonzero(cv2.erode((res.mask > 0).astype(np.uint8), np.ones((3, 3), np.uint8)))
     X, Y = xs + x0, ys + y0
     seen = (X >= 0) & (Y >= 0) & (X < W) & (Y < H)
-    if hidden is not None:
-        seen[seen] = ~hidden[Y[seen], X[seen]] | (mask[Y[seen], X[seen]] if mask is not None else False)
+    if mask is not None:
+        seen[seen] = mask[Y[seen], X[seen]]
+    elif hidden is not None:
+        seen[seen] = ~hidden[Y[seen], X[seen]]
     if seen.sum() < 12:
         return float("inf")
     ys, xs, X, Y = ys[seen], xs[seen], X[seen], Y[seen]
