@@ -640,7 +640,7 @@ def test_shading_finish_turns_what_the_outline_leaves(renderer, camera, lmo_mode
     """The ape under a light from the side, the start turned 5 deg about the axis (of 12) that
     keeps its silhouette best (IoU 0.98 with the mask): the contour fit stays ~5 deg off; the
     shading finish (the default ``shading_finish_deg``) aligns the fit turned 6 deg about the axis
-    whose turn keeps the outline best and keeps it, its shading explained by one light 5% better
+    whose turn keeps the outline best and keeps it, its shading explained by one light 3% better
     or more: within 1.5 deg. Gated off (``shading_finish_min_iou`` above 1) it runs nothing."""
     from finepose.fine.refine import local_rotation_starts
 
