@@ -203,10 +203,10 @@ def shading_residual(renderer: Renderer, camera: Camera, model: ObjectModel, pos
     not those in ``hidden``) of the mean absolute difference over the channels (0-255 units).
     Inside the mask only: what covers the object there is not the object, whether or not an
     occluder mask tells of it (synthetic test sets, oracle masks, against the silhouette's pixels
-    outside ``hidden``: 5 deg & 5 px YCB 390 -> 392 of 412, LM-O 337 -> 337 of 353). Unlike :func:`shading_agreement`, which
-    assumes a light, it needs no idea where the light comes from: a pose turned a few degrees
-    about an axis the outline hardly shows keeps its silhouette but not its pattern of light and
-    shade. inf when fewer than 12 pixels are seen."""
+    outside ``hidden``: 5 deg & 5 px YCB 390 -> 392 of 412, LM-O 337 -> 337 of 353). Unlike
+    :func:`shading_agreement`, which assumes a light, it needs no idea where the light comes
+    from: a pose turned a few degrees about an axis the outline hardly shows keeps its silhouette
+    but not its pattern of light and shade. inf when fewer than 12 pixels are seen."""
     import cv2
 
     res, (x0, y0) = renderer.render_window(camera, model, pose, margin_px=2, rgb=True, ambient=1.0, normals=True)
