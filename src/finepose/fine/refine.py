@@ -749,7 +749,7 @@ def refine(
             scored = _fit(renderer, camera, model, pose, ev, edges, n_points)
             if scored[1] < best_scored[1] - iou_slack:
                 continue
-            res = shading_residual(renderer, camera, model, pose, image, ev.hidden, ev.mask)
+            res = shading_residual(renderer, camera, model, pose, image, mask=ev.mask)
             if best is None or res < best[0]:
                 best = (res, pose, trace, scored)
         return best
@@ -775,7 +775,7 @@ def refine(
         if not (wanted and mask is not None and best_fit is not None and best_scored[1] >= shading_finish_min_iou):
             continue
         if residual is None:
-            residual = shading_residual(renderer, camera, model, best_pose, image, ev.hidden, ev.mask)
+            residual = shading_residual(renderer, camera, model, best_pose, image, mask=ev.mask)
         probe = shading_choice(candidates(), slack) if np.isfinite(residual) else None
         kept = probe is not None and probe[0] < (1.0 - gain) * residual
         info[step] = {"residual_before": residual, "residual_probe": probe[0] if probe else None, "kept": kept}
