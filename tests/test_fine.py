@@ -691,3 +691,13 @@ def test_shading_depth_probe_refits_held_depths_for_small_plain_objects(renderer
     duck = lmo_models[9]
     dres = renderer.render(camera, [(duck, truth)], rgb=True)
     assert "shading_depth" not in refine(dres.rgb, camera, duck, truth, mask=dres.mask > 0, renderer=renderer).extra
+
+
+def test_lm_icp_median_is_numpys():
+    from finepose.fine.lm_icp import _median
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 4, 119, 120, 241):
+        for _ in range(50):
+            x = np.abs(rng.normal(size=n)) * rng.uniform(0.1, 10.0)
+            assert _median(x) == float(np.median(x))

@@ -126,3 +126,26 @@ def test_two_renderers_in_one_process_do_not_mix(camera, sphere_model, box_model
     again = a.render(camera, [(sphere_model, look_at_pose(500.0))]).mask
     np.testing.assert_array_equal(first, again)
     assert first.sum() > 0
+
+
+def test_silhouette_window_from_hull_equals_window_of_all_vertices(camera, lmo_models):
+    from finepose.render.renderer import points_window, silhouette_window
+
+    rng = np.random.default_rng(3)
+    for model in lmo_models.values():
+        proxy = model.proxy()
+        assert 4 <= len(proxy.hull_vertices) < len(proxy.vertices)
+        for _ in range(20):
+            pose = look_at_pose(rng.uniform(150, 1500), rng.normal(size=3) * 2.0, rng.normal(size=2) * 150)
+            for m in (model, proxy):
+                assert silhouette_window(camera, m, pose, 10.0, 1) == points_window(camera, pose.apply(m.vertices), 10.0, 1)
+    # Near the camera (part of the model behind the near plane) the 3x canvas, as before.
+    close = look_at_pose(20.0)
+    m = next(iter(lmo_models.values()))
+    assert silhouette_window(camera, m, close) == (-640, -480, 1280, 960)
+
+
+def test_hull_of_a_flat_mesh_is_every_vertex():
+    square = ObjectModel(1, "square", np.array([[0, 0, 0], [10, 0, 0], [10, 10, 0], [0, 10, 0]], float),
+                         np.array([[0, 1, 2], [0, 2, 3]]), np.tile([0.0, 0.0, 1.0], (4, 1)))
+    assert len(square.hull_vertices) == 4

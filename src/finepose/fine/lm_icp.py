@@ -20,7 +20,7 @@ from finepose.fine.evidence import lambertian_fit
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose, rotation_exp, rotation_log
 from finepose.models.object_model import ObjectModel
-from finepose.render.contour import Contour, pixel_values
+from finepose.render.contour import Contour, pixel_values, tangent_angles
 from finepose.render.renderer import Renderer
 
 
@@ -110,6 +110,19 @@ class IcpResult:
     error_trace: list[float]     # robust mean point-to-line distance (px) per iteration
     inlier_fraction: float
     model_contour: Contour | None = None
+
+
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a 1-D array, the same number at a third of its overhead (LM-ICP takes one
+    or two every iteration)."""
+    n = len(x)
+    if n == 0:
+        return float("nan")
+    h = n // 2
+    if n % 2:
+        return float(np.partition(x, h)[h])
+    p = np.partition(x, (h - 1, h))
+    return float((p[h - 1] + p[h]) / 2.0)
 
 
 def _huber_weights(r: np.ndarray, k: float) -> np.ndarray:
@@ -273,8 +286,7 @@ def lm_icp(
                 break
         P3 = sil.contour.points_3d
         uv, _, _ = project_with_jacobian(camera, pose, P3, False)
-        d = np.roll(uv, -2, axis=0) - np.roll(uv, 2, axis=0)
-        ang = np.arctan2(d[:, 1], d[:, 0])
+        ang = tangent_angles(uv, 2)
         # Image points that count this round: not flagged, and not deep inside the silhouette.
         depth_in = sil.depth_inside(img_pts)
         free = free_all.copy()
@@ -308,7 +320,8 @@ def lm_icp(
         one_sided = ~free[fi[okq]]
         nm = np.column_stack([np.sin(ang[jq]), -np.cos(ang[jq])])
 
-        # Each term: residuals and Jacobian at a pose, with correspondences fixed for this round.
+        # Each term: residuals and Jacobian at a pose, with correspondences fixed for this round;
+        # kept as (term, weights, its residuals and Jacobian at ``pose``), those taken once.
         terms: list = []
 
         def contour_m(p, want_J=True, P3=P3, okm=ok, q=q, n=n):
@@ -319,9 +332,9 @@ def lm_icp(
             puv, pJ, _ = project_with_jacobian(camera, p, P3[jq], want_J)
             return np.einsum("ij,ij->i", puv - qi, nm), (np.einsum("ij,ijk->ik", nm, pJ) if want_J else None)
 
-        r_m, _ = contour_m(pose, False)
-        r_i, _ = contour_i(pose, False)
-        scale = 1.4826 * np.median(np.abs(np.concatenate([r_m, r_i]))) + 0.3
+        at_m, at_i = contour_m(pose), contour_i(pose)
+        r_m, r_i = at_m[0], at_i[0]
+        scale = 1.4826 * _median(np.abs(np.concatenate([r_m, r_i]))) + 0.3
         k_h = 1.5 * scale
         w_m = _huber_weights(r_m, k_h)
         # Equal say for both directions whatever their point counts.
@@ -335,9 +348,9 @@ def lm_icp(
             w_i[fi_] *= (k_h / r_i[fi_]) ** outside_falloff
         w_i[one_sided & (r_i > 0)] = 0.0
         w_m[m_one_sided & (r_m > 0)] = 0.0
-        terms.append((contour_m, w_m))
+        terms.append((contour_m, w_m, at_m))
         if len(r_i):
-            terms.append((contour_i, w_i))
+            terms.append((contour_i, w_i, at_i))
         if edges is not None and len(sil.interior_3d) >= 8:
             x0w, y0w, x1w, y1w = sil.window
             pad = int(gate) + 2
@@ -355,8 +368,8 @@ def lm_icp(
                         puv, pJ, _ = project_with_jacobian(camera, p, E3, want_J)
                         return np.einsum("ij,ij->i", puv - Eq, En), (np.einsum("ij,ijk->ik", En, pJ) if want_J else None)
 
-                    r_e, _ = interior_term(pose, False)
-                    terms.append((interior_term, interior_weight * len(r_m) / okk.sum() * _huber_weights(r_e, k_h)))
+                    at_e = interior_term(pose)
+                    terms.append((interior_term, interior_weight * len(r_m) / okk.sum() * _huber_weights(at_e[0], k_h), at_e))
         if photo is not None and len(sil.photo_3d) >= 12:
             Ph3 = sil.photo_3d
             puv0, _, _ = project_with_jacobian(camera, pose, Ph3, False)
@@ -374,10 +387,11 @@ def lm_icp(
                 G = np.stack([gx_, gy_], axis=2)  # (N, 3, 2)
                 return rr, np.einsum("ncj,njk->nck", G, pJ).reshape(-1, 6)
 
-            r_p, _ = photo_term(pose, False)
-            s_p = 1.4826 * np.median(np.abs(r_p)) + 1.0
+            at_p = photo_term(pose)
+            r_p = at_p[0]
+            s_p = 1.4826 * _median(np.abs(r_p)) + 1.0
             w_p = _huber_weights(r_p, 1.5 * s_p) * photo_weight * (len(r_m) / len(r_p)) * (scale / s_p) ** 2
-            terms.append((photo_term, w_p))
+            terms.append((photo_term, w_p, at_p))
         if box is not None:
             bx, by, bw, bh = box
             # Extreme pixel centres of the visible part: x + 0.5 and x + w + 0.5 (no +1 in BOP boxes).
@@ -392,11 +406,11 @@ def lm_icp(
                 rr = sign * (puv[np.arange(4), comp] - np.array(sides))
                 return rr, ((sign[:, None] * pJ[np.arange(4), comp]) if want_J else None)
 
-            r_b, _ = box_term(pose, False)
+            at_b = box_term(pose)
             # Robust: a side that the silhouette passes by far (something hides the object there)
             # pulls little.
-            w_b = box_weight * _huber_weights(r_b, 3.0 * scale + 2.0)
-            terms.append((box_term, w_b))
+            w_b = box_weight * _huber_weights(at_b[0], 3.0 * scale + 2.0)
+            terms.append((box_term, w_b, at_b))
         if anchors is not None and anchor_weight > 0 and len(anchors[0]):
             A3, A2 = anchors
 
@@ -404,8 +418,8 @@ def lm_icp(
                 puv, pJ, _ = project_with_jacobian(camera, p, A3, want_J)
                 return (puv - A2).reshape(-1), (pJ.reshape(-1, 6) if want_J else None)
 
-            r_a, _ = anchor_term(pose, False)
-            terms.append((anchor_term, anchor_weight * np.exp(-it / 5.0) * _huber_weights(r_a, 3.0)))
+            at_a = anchor_term(pose)
+            terms.append((anchor_term, anchor_weight * np.exp(-it / 5.0) * _huber_weights(at_a[0], 3.0), at_a))
         if prior_sigma is not None:
             # The contour points are strongly correlated: count them as ~n/10 independent ones.
             pw = prior_weight * max(len(r_m), 1) / 10.0 * scale**2
@@ -415,16 +429,15 @@ def lm_icp(
                 rv = rotation_log(p.R @ prior_R.T)
                 return np.concatenate([rv, p.t - prior_t]) / sig, (np.diag(1.0 / sig) if want_J else None)
 
-            terms.append((prior_term, np.full(6, pw)))
+            terms.append((prior_term, np.full(6, pw), prior_term(pose)))
 
         def cost(p) -> float:
-            return float(sum(np.sum(wt * fn(p, False)[0] ** 2) for fn, wt in terms))
+            return float(sum(np.sum(wt * fn(p, False)[0] ** 2) for fn, wt, _ in terms))
 
         H = np.zeros((6, 6))
         g = np.zeros(6)
         old_cost = 0.0  # cost(pose), from the residuals at hand
-        for fn, wt in terms:
-            rr, JJ = fn(pose)
+        for _, wt, (rr, JJ) in terms:
             H += JJ.T @ (wt[:, None] * JJ)
             g += JJ.T @ (wt * rr)
             old_cost += float(np.sum(wt * rr**2))

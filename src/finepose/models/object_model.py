@@ -96,6 +96,17 @@ class ObjectModel:
         self._proxy = (max_faces, out)
         return out
 
+    @property
+    def hull_vertices(self) -> np.ndarray:
+        """The vertices (K, 3) float32 mm on the mesh's convex hull (every vertex of a flat or
+        degenerate mesh), cached: a projection's extremes and nearest depth are always among them
+        (a perspective view maps the hull onto the hull of the projected points), so a silhouette's
+        window needs only these (a 3000-face proxy: ~200 of ~1700)."""
+        cached = getattr(self, "_hull", None)
+        if cached is None:
+            cached = self._hull = self.vertices[hull_indices(self.vertices)]
+        return cached
+
     def eval_points(self, max_points: int = 2000) -> np.ndarray:
         """Up to ``max_points`` vertices (float64, mm) spread over the mesh, for pose metrics."""
         v = self.vertices.astype(np.float64)
@@ -131,16 +142,24 @@ class ObjectModel:
         )
 
 
-def mesh_diameter(vertices: np.ndarray) -> float:
-    """Largest distance (mm) between two vertices, computed on the convex hull."""
+def hull_indices(vertices: np.ndarray) -> np.ndarray:
+    """Indices of the points (N, 3) on their convex hull, sorted; all of them when the points are
+    flat or degenerate (no 3D hull)."""
     from scipy.spatial import ConvexHull, QhullError
-    from scipy.spatial.distance import pdist
 
     pts = np.asarray(vertices, dtype=np.float64)
     try:
-        pts = pts[ConvexHull(pts).vertices]
+        return np.sort(ConvexHull(pts).vertices)
     except (QhullError, ValueError):
-        pass  # flat or degenerate mesh: use every vertex
+        return np.arange(len(pts))
+
+
+def mesh_diameter(vertices: np.ndarray) -> float:
+    """Largest distance (mm) between two vertices, computed on the convex hull."""
+    from scipy.spatial.distance import pdist
+
+    pts = np.asarray(vertices, dtype=np.float64)
+    pts = pts[hull_indices(pts)]
     if len(pts) > 4000:  # keep pdist's memory bounded
         pts = pts[np.linspace(0, len(pts) - 1, 4000).astype(int)]
     return float(pdist(pts).max()) if len(pts) > 1 else 0.0

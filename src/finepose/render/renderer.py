@@ -344,8 +344,9 @@ def silhouette_window(
     """Pixel window ``(x0, y0, x1, y1)`` (x1, y1 exclusive) holding the model's whole silhouette.
 
     Falls back to a 3x canvas around the image when part of the model is behind the near plane
-    (its projection is then unbounded)."""
-    return points_window(camera, pose.apply(model.vertices), near_mm, margin_px)
+    (its projection is then unbounded). Only the hull's vertices are projected (the same window,
+    for a tenth of the work)."""
+    return points_window(camera, pose.apply(model.hull_vertices), near_mm, margin_px)
 
 
 def points_window(camera: Camera, points_cam: np.ndarray, near_mm: float = 10.0, margin_px: int = 2) -> tuple[int, int, int, int]:
