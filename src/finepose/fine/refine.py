@@ -287,7 +287,10 @@ def feature_anchors(
     kept: dict[str, Matches] = {}
     for name in names:
         m = source_matches(name, mp, mang, ip, iang, m_ok, i_ok)
-        kept[name] = prosac_inliers(m, mc.points_3d, ip, camera, pose)
+        # Plain PROSAC, without USAC's local optimisation of the consensus: ~16 ms less per object
+        # and as accurate (synthetic test and separate sets, oracle masks: 5 deg & 5 px 392, 337,
+        # 195, 183 against 392, 338, 195, 183; ADD-S 404, 350, 204, 185 against 405, 349, 202, 185).
+        kept[name] = prosac_inliers(m, mc.points_3d, ip, camera, pose, local_optimization=False)
     counts = {k: len(v) for k, v in kept.items()}
     final = ensemble_matches(kept, ip, mp) if features == "ensemble" else kept[features]
     counts["anchors"] = len(final)
