@@ -62,7 +62,7 @@ class ObjectModel:
             raise FineposeError(f"{where}: faces index vertices that do not exist")
         self.vertex_normals = np.ascontiguousarray(self.vertex_normals, dtype=np.float32)
         if self.diameter_mm <= 0:
-            self.diameter_mm = mesh_diameter(self.vertices)
+            self.diameter_mm = mesh_diameter(self.hull_vertices)  # one qhull run serves the window too
         if not np.any(self.bbox_size):
             lo, hi = self.vertices.min(0), self.vertices.max(0)
             self.bbox_min, self.bbox_size = lo.astype(np.float64), (hi - lo).astype(np.float64)
