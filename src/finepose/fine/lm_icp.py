@@ -277,6 +277,7 @@ def lm_icp(
     free_all = ~evidence.occluded
     aw_img = evidence.angle_weight_px
     whole = ImageEvidence(img_pts, evidence.tangents, img_n, np.zeros(len(img_pts), bool), aw_img) if evidence.cover_occluded else None
+    img_feat = whole._features(img_pts, evidence.tangents) if whole is not None else evidence._features(img_pts, evidence.tangents)
     for it in range(1, max_iterations + 1):
         if sil is None or (it - 1) % rerender_every == 0:
             try:
@@ -285,7 +286,9 @@ def lm_icp(
             except Exception:  # the model left the view: keep the last pose
                 break
         P3 = sil.contour.points_3d
-        uv, _, _ = project_with_jacobian(camera, pose, P3, False)
+        # The contour points projected once per pose, for both directions' residuals (and their
+        # Jacobian) and for the check that a step keeps them in front of the camera.
+        uv, J3, _ = project_with_jacobian(camera, pose, P3)
         ang = tangent_angles(uv, 2)
         # Image points that count this round: not flagged, and not deep inside the silhouette.
         depth_in = sil.depth_inside(img_pts)
@@ -312,8 +315,7 @@ def lm_icp(
         mtree = cKDTree(np.column_stack([uv, aw_img * np.cos(ang), aw_img * np.sin(ang)]))
         pull = free | (~free_all & (depth_in < 0.5)) if evidence.cover_occluded else free
         fi = np.nonzero(pull)[0]
-        dq, jq = mtree.query(np.column_stack([img_pts[fi], aw_img * np.cos(evidence.tangents[fi]),
-                                              aw_img * np.sin(evidence.tangents[fi])]), distance_upper_bound=gate)
+        dq, jq = mtree.query(img_feat[fi], distance_upper_bound=gate)
         okq = np.isfinite(dq)
         jq = jq[okq]
         qi = img_pts[fi[okq]]
@@ -321,18 +323,20 @@ def lm_icp(
         nm = np.column_stack([np.sin(ang[jq]), -np.cos(ang[jq])])
 
         # Each term: residuals and Jacobian at a pose, with correspondences fixed for this round;
-        # kept as (term, weights, its residuals and Jacobian at ``pose``), those taken once.
+        # kept as (term, weights, its residuals and Jacobian at ``pose``), those taken once. A
+        # term is called with the pose and, as ``p3``, the contour points' projection there (and
+        # its Jacobian when ``want_J``).
         terms: list = []
 
-        def contour_m(p, want_J=True, P3=P3, okm=ok, q=q, n=n):
-            puv, pJ, _ = project_with_jacobian(camera, p, P3[okm], want_J)
-            return np.einsum("ij,ij->i", puv - q, n), (np.einsum("ij,ijk->ik", n, pJ) if want_J else None)
+        def contour_m(p, want_J=True, p3=None, okm=ok, q=q, n=n):
+            puv, pJ = p3
+            return np.einsum("ij,ij->i", puv[okm] - q, n), (np.einsum("ij,ijk->ik", n, pJ[okm]) if want_J else None)
 
-        def contour_i(p, want_J=True, P3=P3, jq=jq, qi=qi, nm=nm):
-            puv, pJ, _ = project_with_jacobian(camera, p, P3[jq], want_J)
-            return np.einsum("ij,ij->i", puv - qi, nm), (np.einsum("ij,ijk->ik", nm, pJ) if want_J else None)
+        def contour_i(p, want_J=True, p3=None, jq=jq, qi=qi, nm=nm):
+            puv, pJ = p3
+            return np.einsum("ij,ij->i", puv[jq] - qi, nm), (np.einsum("ij,ijk->ik", nm, pJ[jq]) if want_J else None)
 
-        at_m, at_i = contour_m(pose), contour_i(pose)
+        at_m, at_i = contour_m(pose, True, (uv, J3)), contour_i(pose, True, (uv, J3))
         r_m, r_i = at_m[0], at_i[0]
         scale = 1.4826 * _median(np.abs(np.concatenate([r_m, r_i]))) + 0.3
         k_h = 1.5 * scale
@@ -364,7 +368,7 @@ def lm_icp(
                 if okk.sum() >= 8:
                     E3, Eq, En = sil.interior_3d[okk], epts[jq2[okk]], enrm[jq2[okk]]
 
-                    def interior_term(p, want_J=True, E3=E3, Eq=Eq, En=En):
+                    def interior_term(p, want_J=True, p3=None, E3=E3, Eq=Eq, En=En):
                         puv, pJ, _ = project_with_jacobian(camera, p, E3, want_J)
                         return np.einsum("ij,ij->i", puv - Eq, En), (np.einsum("ij,ijk->ik", En, pJ) if want_J else None)
 
@@ -372,22 +376,24 @@ def lm_icp(
                     terms.append((interior_term, interior_weight * len(r_m) / okk.sum() * _huber_weights(at_e[0], k_h), at_e))
         if photo is not None and len(sil.photo_3d) >= 12:
             Ph3 = sil.photo_3d
-            puv0, _, _ = project_with_jacobian(camera, pose, Ph3, False)
-            col, _, _ = photo.sample(puv0)
+            puv0, pJ0, _ = project_with_jacobian(camera, pose, Ph3)
+            col, gx0, gy0 = photo.sample(puv0)
             alb = sil.photo_albedo
             # Lambertian illumination fitted at the current pose, then held.
             pred = lambertian_fit(col, sil.photo_normal, alb)
 
-            def photo_term(p, want_J=True, Ph3=Ph3, pred=pred):
-                puv, pJ, _ = project_with_jacobian(camera, p, Ph3, want_J)
-                c_, gx_, gy_ = photo.sample(puv)
+            def photo_residuals(c_, gx_, gy_, pJ, pred=pred):
                 rr = (c_ - pred).reshape(-1)
-                if not want_J:
+                if pJ is None:
                     return rr, None
                 G = np.stack([gx_, gy_], axis=2)  # (N, 3, 2)
                 return rr, np.einsum("ncj,njk->nck", G, pJ).reshape(-1, 6)
 
-            at_p = photo_term(pose)
+            def photo_term(p, want_J=True, p3=None, Ph3=Ph3):
+                puv, pJ, _ = project_with_jacobian(camera, p, Ph3, want_J)
+                return photo_residuals(*photo.sample(puv), pJ)
+
+            at_p = photo_residuals(col, gx0, gy0, pJ0)  # the sample at hand: photo_term(pose)
             r_p = at_p[0]
             s_p = 1.4826 * _median(np.abs(r_p)) + 1.0
             w_p = _huber_weights(r_p, 1.5 * s_p) * photo_weight * (len(r_m) / len(r_p)) * (scale / s_p) ** 2
@@ -401,7 +407,7 @@ def lm_icp(
             comp = np.array([0, 1, 0, 1])
             Pb = P3[ext]
 
-            def box_term(p, want_J=True, Pb=Pb):
+            def box_term(p, want_J=True, p3=None, Pb=Pb):
                 puv, pJ, _ = project_with_jacobian(camera, p, Pb, want_J)
                 rr = sign * (puv[np.arange(4), comp] - np.array(sides))
                 return rr, ((sign[:, None] * pJ[np.arange(4), comp]) if want_J else None)
@@ -414,7 +420,7 @@ def lm_icp(
         if anchors is not None and anchor_weight > 0 and len(anchors[0]):
             A3, A2 = anchors
 
-            def anchor_term(p, want_J=True):
+            def anchor_term(p, want_J=True, p3=None):
                 puv, pJ, _ = project_with_jacobian(camera, p, A3, want_J)
                 return (puv - A2).reshape(-1), (pJ.reshape(-1, 6) if want_J else None)
 
@@ -425,14 +431,14 @@ def lm_icp(
             pw = prior_weight * max(len(r_m), 1) / 10.0 * scale**2
             sig = np.array([prior_sigma[0]] * 3 + [prior_sigma[1], prior_sigma[1], prior_sigma[2]], float)
 
-            def prior_term(p, want_J=True):
+            def prior_term(p, want_J=True, p3=None):
                 rv = rotation_log(p.R @ prior_R.T)
                 return np.concatenate([rv, p.t - prior_t]) / sig, (np.diag(1.0 / sig) if want_J else None)
 
             terms.append((prior_term, np.full(6, pw), prior_term(pose)))
 
-        def cost(p) -> float:
-            return float(sum(np.sum(wt * fn(p, False)[0] ** 2) for fn, wt, _ in terms))
+        def cost(p, p3) -> float:
+            return float(sum(np.sum(wt * fn(p, False, p3)[0] ** 2) for fn, wt, _ in terms))
 
         H = np.zeros((6, 6))
         g = np.zeros(6)
@@ -453,10 +459,11 @@ def lm_icp(
                 lam *= 10
                 continue
             cand = apply_update(pose, delta)
-            if (project_with_jacobian(camera, cand, P3, False)[2] <= 1e-3).any() or cand.t[2] <= 0:
+            uv_c, _, z_c = project_with_jacobian(camera, cand, P3, False)
+            if (z_c <= 1e-3).any() or cand.t[2] <= 0:
                 lam *= 10
                 continue
-            if cost(cand) < old_cost:
+            if cost(cand, (uv_c, None)) < old_cost:
                 pose = cand
                 lam = max(lam / 3, 1e-7)
                 improved = True
