@@ -2,11 +2,14 @@
 feature alone and for the ensemble), Fig. 3.4 (alignment error against LM-ICP iteration, per feature)
 and Fig. 3.5b (CDF of the rotation error after refinement).
 
-    .venv/bin/python benchmarks/fine_alignment.py DATASET --out DIR [--limit N] [--oracle-mask] [--workers 2]
+    .venv/bin/python benchmarks/fine_alignment.py DATASET --out DIR [--limit N] [--oracle-mask] [--workers 2] [--alignment-only]
 
 Every run is the refine tier of ``finepose eval`` (init 15 deg / 0.1 / 0.05, seed 0) with
 ``--estimator fine --option features=F``. Writes DIR/table_3_1.md, DIR/fig_3_4.png, DIR/fig_3_5b.png
-and DIR/summary.json.
+and DIR/summary.json. ``--alignment-only``: the thesis's setting, the features' anchors, PROSAC and
+LM-ICP from the one start, without what ``refine`` adds after it (the restart hypotheses, the local
+search, the depth search, the unfaded and shading finishes: ``ALIGNMENT_ONLY``), which all
+features share and which wash out their differences.
 """
 
 from __future__ import annotations
@@ -20,6 +23,9 @@ import numpy as np
 from finepose.evaluate.bench import EvalConfig, run_eval
 
 FEATURES = ["bhog", "shape-context", "chamfer", "ensemble", "none"]
+# refine's options that leave the alignment of the thesis alone (its restarts and finishes off).
+ALIGNMENT_ONLY = {"hypotheses": "false", "local_search_deg": "none", "depth_search_frac": "0",
+                  "unfaded_finish_iterations": "0", "shading_finish_deg": "none", "shading_depth_px": "0"}
 LABELS = {"bhog": "Buffer of HOG", "shape-context": "Shape context", "chamfer": "Chamfer (MF)",
           "ensemble": "Ensemble", "none": "Contour ICP only"}
 
@@ -44,13 +50,18 @@ def main() -> None:
     ap.add_argument("--features", default=",".join(FEATURES))
     ap.add_argument("--hypotheses", choices=["auto", "true", "false"], default="auto",
                     help="refine's hypotheses option (auto: its default, on when a mask is given)")
+    ap.add_argument("--alignment-only", action="store_true",
+                    help="the features, PROSAC and LM-ICP from the one start alone (ALIGNMENT_ONLY options)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     feats = args.features.split(",")
+    base = dict(ALIGNMENT_ONLY) if args.alignment_only else {}
+    if args.hypotheses != "auto":
+        base["hypotheses"] = args.hypotheses
     runs = {}
     for f in feats:
         cfg = EvalConfig(dataset=args.dataset, estimator="fine", limit=args.limit, oracle_mask=args.oracle_mask,
-                         options={"features": f, **({} if args.hypotheses == "auto" else {"hypotheses": args.hypotheses})})
+                         options={"features": f, **base})
         out = run_eval(cfg, workers=args.workers)
         runs[f] = out
         m = out.summary["metrics"]
@@ -80,7 +91,7 @@ def main() -> None:
         acc.append(f"| {LABELS[f]} | {m['ar_mspd']:.3f} | {m['ar_mssd']:.3f} | {m['recall_adds_0.1d']:.3f} | "
                    f"{m['within_5deg_mspd5px']:.3f} | {m['rot_err_deg_median'] if m['rot_err_deg_median'] is None else round(m['rot_err_deg_median'], 2)} | "
                    f"{t['per_object_s_median']:.3f} / {t['per_object_s_p90']:.3f} |")
-    head = [f"Dataset `{args.dataset}`, refine tier, init 15 deg / 0.1 / 0.05, seed 0, "
+    head = [f"Dataset `{args.dataset}`, refine tier{' (alignment only: one start, no restarts or finishes)' if args.alignment_only else ''}, init 15 deg / 0.1 / 0.05, seed 0, "
             f"{'oracle mask' if args.oracle_mask else 'no oracle mask (segmented evidence)'}, "
             f"{runs[feats[0]].summary['n_targets_counted']} targets. RE and RMSE in normalised contour coordinates "
             "(observed contour box = unit square), mean over targets; time = median seconds per object.", ""]
