@@ -277,7 +277,7 @@ def lm_icp(
     free_all = ~evidence.occluded
     aw_img = evidence.angle_weight_px
     whole = ImageEvidence(img_pts, evidence.tangents, img_n, np.zeros(len(img_pts), bool), aw_img) if evidence.cover_occluded else None
-    img_feat = whole._features(img_pts, evidence.tangents) if whole is not None else evidence._features(img_pts, evidence.tangents)
+    img_feat = evidence._features(img_pts, evidence.tangents)  # the image points' match features, fixed
     for it in range(1, max_iterations + 1):
         if sil is None or (it - 1) % rerender_every == 0:
             try:
@@ -286,8 +286,8 @@ def lm_icp(
             except Exception:  # the model left the view: keep the last pose
                 break
         P3 = sil.contour.points_3d
-        # The contour points projected once per pose, for both directions' residuals (and their
-        # Jacobian) and for the check that a step keeps them in front of the camera.
+        # The contour points projected once per pose (with the Jacobian), for both directions'
+        # residuals; a trial step's one projection serves its in-front check and its cost alike.
         uv, J3, _ = project_with_jacobian(camera, pose, P3)
         ang = tangent_angles(uv, 2)
         # Image points that count this round: not flagged, and not deep inside the silhouette.
