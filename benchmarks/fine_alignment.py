@@ -2,9 +2,9 @@
 feature alone and for the ensemble), Fig. 3.4 (alignment error against LM-ICP iteration, per feature)
 and Fig. 3.5b (CDF of the rotation error after refinement).
 
-    .venv/bin/python benchmarks/fine_alignment.py DATASET --out DIR [--limit N] [--oracle-mask] [--workers 2] [--alignment-only]
+    .venv/bin/python benchmarks/fine_alignment.py DATASET --out DIR [--limit N] [--oracle-mask] [--workers 2] [--alignment-only] [--init-rot-deg 15]
 
-Every run is the refine tier of ``finepose eval`` (init 15 deg / 0.1 / 0.05, seed 0) with
+Every run is the refine tier of ``finepose eval`` (init 15 deg / 0.1 / 0.05, seed 0; ``--init-rot-deg`` for other turns) with
 ``--estimator fine --option features=F``. Writes DIR/table_3_1.md, DIR/fig_3_4.png, DIR/fig_3_5b.png
 and DIR/summary.json. ``--alignment-only``: the thesis's setting, the features' anchors, PROSAC and
 LM-ICP from the one start, without what ``refine`` adds after it (the restart hypotheses, the local
@@ -50,6 +50,8 @@ def main() -> None:
     ap.add_argument("--features", default=",".join(FEATURES))
     ap.add_argument("--hypotheses", choices=["auto", "true", "false"], default="auto",
                     help="refine's hypotheses option (auto: its default, on when a mask is given)")
+    ap.add_argument("--init-rot-deg", type=float, default=15.0,
+                    help="the starting poses' rotation error (deg; the issue's figures: 15)")
     ap.add_argument("--alignment-only", action="store_true",
                     help="the features, PROSAC and LM-ICP from the one start alone (ALIGNMENT_ONLY options)")
     args = ap.parse_args()
@@ -60,7 +62,7 @@ def main() -> None:
         base["hypotheses"] = args.hypotheses
     runs = {}
     for f in feats:
-        cfg = EvalConfig(dataset=args.dataset, estimator="fine", limit=args.limit, oracle_mask=args.oracle_mask,
+        cfg = EvalConfig(dataset=args.dataset, estimator="fine", limit=args.limit, oracle_mask=args.oracle_mask, init_rot_deg=args.init_rot_deg,
                          options={"features": f, **base})
         out = run_eval(cfg, workers=args.workers)
         runs[f] = out
@@ -91,7 +93,7 @@ def main() -> None:
         acc.append(f"| {LABELS[f]} | {m['ar_mspd']:.3f} | {m['ar_mssd']:.3f} | {m['recall_adds_0.1d']:.3f} | "
                    f"{m['within_5deg_mspd5px']:.3f} | {m['rot_err_deg_median'] if m['rot_err_deg_median'] is None else round(m['rot_err_deg_median'], 2)} | "
                    f"{t['per_object_s_median']:.3f} / {t['per_object_s_p90']:.3f} |")
-    head = [f"Dataset `{args.dataset}`, refine tier{' (alignment only: one start, no restarts or finishes)' if args.alignment_only else ''}, init 15 deg / 0.1 / 0.05, seed 0, "
+    head = [f"Dataset `{args.dataset}`, refine tier{' (alignment only: one start, no restarts or finishes)' if args.alignment_only else ''}, init {args.init_rot_deg:g} deg / 0.1 / 0.05, seed 0, "
             f"{'oracle mask' if args.oracle_mask else 'no oracle mask (segmented evidence)'}, "
             f"{runs[feats[0]].summary['n_targets_counted']} targets. RE and RMSE in normalised contour coordinates "
             "(observed contour box = unit square), mean over targets; time = median seconds per object.", ""]
