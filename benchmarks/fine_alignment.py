@@ -93,7 +93,9 @@ def main() -> None:
         acc.append(f"| {LABELS[f]} | {m['ar_mspd']:.3f} | {m['ar_mssd']:.3f} | {m['recall_adds_0.1d']:.3f} | "
                    f"{m['within_5deg_mspd5px']:.3f} | {m['rot_err_deg_median'] if m['rot_err_deg_median'] is None else round(m['rot_err_deg_median'], 2)} | "
                    f"{t['per_object_s_median']:.3f} / {t['per_object_s_p90']:.3f} |")
-    head = [f"Dataset `{args.dataset}`, refine tier{' (alignment only: one start, no restarts or finishes)' if args.alignment_only else ''}, init {args.init_rot_deg:g} deg / 0.1 / 0.05, seed 0, "
+    init = runs[feats[0]].summary["init"]  # the starts as the runs drew them
+    head = [f"Dataset `{args.dataset}`, refine tier{' (alignment only: one start, no restarts or finishes)' if args.alignment_only else ''}, "
+            f"init {init['rot_deg']:g} deg / {init['trans_frac']:g} / {init['depth_frac']:g}, seed 0, "
             f"{'oracle mask' if args.oracle_mask else 'no oracle mask (segmented evidence)'}, "
             f"{runs[feats[0]].summary['n_targets_counted']} targets. RE and RMSE in normalised contour coordinates "
             "(observed contour box = unit square), mean over targets; time = median seconds per object.", ""]
