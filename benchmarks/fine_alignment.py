@@ -2,7 +2,7 @@
 feature alone and for the ensemble), Fig. 3.4 (alignment error against LM-ICP iteration, per feature)
 and Fig. 3.5b (CDF of the rotation error after refinement).
 
-    .venv/bin/python benchmarks/fine_alignment.py DATASET --out DIR [--limit N] [--oracle-mask] [--workers 2] [--alignment-only] [--init-rot-deg 15]
+    .venv/bin/python benchmarks/fine_alignment.py DATASET --out DIR [--limit N] [--oracle-mask] [--workers 2] [--alignment-only] [--init-rot-deg 15] [--rows]
 
 Every run is the refine tier of ``finepose eval`` (init 15 deg / 0.1 / 0.05, seed 0; ``--init-rot-deg`` for other turns) with
 ``--estimator fine --option features=F``. Writes DIR/table_3_1.md, DIR/fig_3_4.png, DIR/fig_3_5b.png
@@ -30,6 +30,11 @@ LABELS = {"bhog": "Buffer of HOG", "shape-context": "Shape context", "chamfer": 
           "ensemble": "Ensemble", "none": "Contour ICP only"}
 
 
+def _plain(v):
+    """JSON for the rows' NumPy values."""
+    return v.tolist() if hasattr(v, "tolist") else float(v)
+
+
 def _finish(plt, fig, ax, xlabel: str, ylabel: str, path: Path) -> None:
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
@@ -54,6 +59,7 @@ def main() -> None:
                     help="the starting poses' rotation error (deg; the issue's figures: 15)")
     ap.add_argument("--alignment-only", action="store_true",
                     help="the features, PROSAC and LM-ICP from the one start alone (ALIGNMENT_ONLY options)")
+    ap.add_argument("--rows", action="store_true", help="also write each feature's per-target rows to DIR/rows_F.jsonl")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     feats = args.features.split(",")
@@ -66,6 +72,10 @@ def main() -> None:
                          options={"features": f, **base})
         out = run_eval(cfg, workers=args.workers)
         runs[f] = out
+        if args.rows:
+            with open(args.out / f"rows_{f}.jsonl", "w") as fh:
+                for r in out.rows:
+                    fh.write(json.dumps({k: v for k, v in r.items() if k != "error_trace"}, default=_plain) + "\n")
         m = out.summary["metrics"]
         print(f"{f:14s} AR_MSPD {m['ar_mspd']:.3f} AR_MSSD {m['ar_mssd']:.3f} ADD-S {m['recall_adds_0.1d']:.3f} "
               f"median rot {m['rot_err_deg_median']}", flush=True)

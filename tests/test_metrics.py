@@ -122,6 +122,30 @@ def test_contour_re_rmse_of_a_grown_square():
     assert contour_re_rmse(model * 3, obs * 3)[0] == pytest.approx(re, rel=1e-6)
 
 
+def test_contour_re_rmse_leaves_out_what_faces_occluded_stretches():
+    from finepose.render.contour import resample_closed
+
+    sq = np.array([[0.0, 0], [100, 0], [100, 100], [0, 100]])
+    (obs,) = resample_closed(sq, 400)
+    hidden = obs[:, 1] > 1e-9  # only the top edge is the object's own outline; the rest is an occluder's
+    # At the truth the model's points along the hidden stretch are not measured against the top edge.
+    assert contour_re_rmse(obs, obs, image_occluded=hidden)[0] < 1e-3
+    # The box stays the whole outline's: a top edge 5 px too high is 0.05 of it.
+    model = obs.copy()
+    model[~hidden, 1] -= 5.0
+    assert contour_re_rmse(model, obs, image_occluded=hidden)[0] == pytest.approx(0.05, abs=1e-3)
+    # A model point bulging into the background away from the hidden stretch still counts.
+    out = np.vstack([obs, [[50.0, -20.0]]])
+    assert contour_re_rmse(out, obs, image_occluded=hidden)[0] > contour_re_rmse(obs, obs, image_occluded=hidden)[0]
+    assert np.isnan(contour_re_rmse(obs, obs, image_occluded=np.ones(len(obs), bool))[0])
+    # An occluder cuts the object in two: the other piece's outline is observed outline too.
+    (piece,) = resample_closed(sq + [150.0, 0.0], 800)
+    both = np.vstack([obs, piece])
+    assert contour_re_rmse(both, obs)[0] > 0.1
+    assert contour_re_rmse(both, obs, more_image_points_px=piece)[0] < 1e-3
+    assert contour_re_rmse(both, obs, more_image_points_px=piece, more_image_occluded=np.ones(len(piece), bool))[0] < 1e-3
+
+
 def test_box_iou():
     from finepose.evaluate import box_iou
 

@@ -203,14 +203,27 @@ def azimuth_elevation_errors_deg(pose_est: Pose, pose_gt: Pose) -> tuple[float, 
 
 
 def contour_re_rmse(
-    model_points_px: np.ndarray, image_points_px: np.ndarray, model_visible: np.ndarray | None = None
+    model_points_px: np.ndarray, image_points_px: np.ndarray, model_visible: np.ndarray | None = None,
+    image_occluded: np.ndarray | None = None, more_image_points_px: np.ndarray | None = None,
+    more_image_occluded: np.ndarray | None = None,
 ) -> tuple[float, float]:
     """The thesis's RE and RMSE between a projected model contour and the observed image contour.
 
     Both are expressed in normalised contour coordinates: the observed contour's bounding box is
     scaled to the unit square (so the numbers do not depend on object size). RE is the mean, RMSE
     the root mean square of the distance from each (visible) model point to the observed contour
-    polyline (densely resampled)."""
+    polyline ``image_points_px`` (M, 2), closed and densely resampled.
+
+    ``image_occluded`` (M,) flags observed stretches that may be where something else hides the
+    object (an occluder's edge or the box border, not the object's own outline): the box is still
+    the whole outline's, but model points whose nearest observed point lies on such a stretch are
+    left out, since no outline of the object was seen there. ``more_image_points_px`` (K, 2), with
+    ``more_image_occluded`` (K,), is more of the observed outline already sampled densely (under a
+    pixel apart; the boundaries of a mask's other pieces where an occluder cuts the object in
+    two): it joins the polyline's points and the box. (Measuring every model point against
+    the unflagged stretches alone, and normalising by their box, made RE explode for mostly hidden
+    objects: RE 0.95 for a fit 0.8 px off whose outline was 39 of 120 points unflagged, and 16 for
+    one with 3 unflagged points 3.5 px apart.)"""
     from finepose.render.contour import resample_closed
 
     obs = np.asarray(image_points_px, dtype=np.float64)
@@ -219,8 +232,20 @@ def contour_re_rmse(
         mod = mod[np.asarray(model_visible, dtype=bool)]
     if len(mod) == 0 or len(obs) < 2:
         return float("nan"), float("nan")
-    lo, hi = obs.min(axis=0), obs.max(axis=0)
+    n_dense = max(8 * len(obs), 400)
+    flags = np.zeros((len(obs), 1)) if image_occluded is None else np.asarray(image_occluded, dtype=np.float64).reshape(-1, 1)
+    dense, dense_flag = resample_closed(obs, n_dense, flags)
+    dense_occ = dense_flag[:, 0] >= 0.5
+    if more_image_points_px is not None and len(more_image_points_px):
+        more = np.asarray(more_image_points_px, dtype=np.float64).reshape(-1, 2)
+        more_occ = np.zeros(len(more), bool) if more_image_occluded is None else np.asarray(more_image_occluded, bool)
+        dense, dense_occ = np.vstack([dense, more]), np.concatenate([dense_occ, more_occ])
+    if dense_occ.all():
+        return float("nan"), float("nan")
+    lo, hi = dense.min(axis=0), dense.max(axis=0)
     scale = 1.0 / max(float(np.max(hi - lo)), 1e-9)
-    (dense,) = resample_closed(obs, max(8 * len(obs), 400))
-    d, _ = cKDTree(dense * scale).query(mod * scale, k=1)
+    d, j = cKDTree(dense * scale).query(mod * scale, k=1)
+    d = d[~dense_occ[j]]
+    if len(d) == 0:
+        return float("nan"), float("nan")
     return float(np.mean(d)), float(np.sqrt(np.mean(d**2)))

@@ -138,11 +138,14 @@ def evidence_re_rmse(contour: Contour, ev: Evidence) -> tuple[float, float]:
     """The thesis's RE and RMSE (normalised contour coordinates, :func:`~finepose.evaluate.metrics.contour_re_rmse`)
     of a model contour against the evidence's sampled outline: the model's points that are seen
     (neither cut by the image border nor over pixels where other things hide the object) against
-    the observed points not flagged occluded."""
+    the whole observed outline (the mask's other pieces too), leaving out the model points nearest
+    its stretches flagged occluded."""
     seen = ~contour.occluded
     if ev.hidden is not None:
         seen &= ~pixel_values(ev.hidden, contour.points)  # the model may lie under occluders there
-    return contour_re_rmse(contour.points, ev.sampled.points[~ev.sampled.occluded], seen)
+    pieces = extra_outline(ev, 1.0, holes=False)
+    more = (pieces[0].points, pieces[0].occluded) if pieces is not None else (None, None)
+    return contour_re_rmse(contour.points, ev.sampled.points, seen, ev.sampled.occluded, *more)
 
 
 def _fit(renderer, camera, model, pose, ev: Evidence, edges, n_points: int = 120):
