@@ -220,10 +220,8 @@ def contour_re_rmse(
     left out, since no outline of the object was seen there. ``more_image_points_px`` (K, 2), with
     ``more_image_occluded`` (K,), is more of the observed outline already sampled densely (under a
     pixel apart; the boundaries of a mask's other pieces where an occluder cuts the object in
-    two): it joins the polyline's points and the box. (Measuring every model point against
-    the unflagged stretches alone, and normalising by their box, made RE explode for mostly hidden
-    objects: RE 0.95 for a fit 0.8 px off whose outline was 39 of 120 points unflagged, and 16 for
-    one with 3 unflagged points 3.5 px apart.)"""
+    two): it joins the polyline's points and the box. The box is the whole outline's so that a
+    mostly hidden object's few unflagged pixels do not set the scale."""
     from finepose.render.contour import resample_closed
 
     obs = np.asarray(image_points_px, dtype=np.float64)
