@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from finepose.evaluate.bench import EvalConfig, run_eval
+from finepose.evaluate.report import per_target_csv
 
 FEATURES = ["bhog", "shape-context", "chamfer", "ensemble", "none"]
 # refine's options that leave the alignment of the thesis alone (its restarts and finishes off).
@@ -28,11 +29,6 @@ ALIGNMENT_ONLY = {"hypotheses": "false", "local_search_deg": "none", "depth_sear
                   "unfaded_finish_iterations": "0", "shading_finish_deg": "none", "shading_depth_px": "0"}
 LABELS = {"bhog": "Buffer of HOG", "shape-context": "Shape context", "chamfer": "Chamfer (MF)",
           "ensemble": "Ensemble", "none": "Contour ICP only"}
-
-
-def _plain(v):
-    """JSON for the rows' NumPy values."""
-    return v.tolist() if hasattr(v, "tolist") else float(v)
 
 
 def _finish(plt, fig, ax, xlabel: str, ylabel: str, path: Path) -> None:
@@ -59,7 +55,7 @@ def main() -> None:
                     help="the starting poses' rotation error (deg; the issue's figures: 15)")
     ap.add_argument("--alignment-only", action="store_true",
                     help="the features, PROSAC and LM-ICP from the one start alone (ALIGNMENT_ONLY options)")
-    ap.add_argument("--rows", action="store_true", help="also write each feature's per-target rows to DIR/rows_F.jsonl")
+    ap.add_argument("--rows", action="store_true", help="also write each feature's per-target rows to DIR/per_target_F.csv (the columns of finepose eval's per_target.csv)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     feats = args.features.split(",")
@@ -73,9 +69,7 @@ def main() -> None:
         out = run_eval(cfg, workers=args.workers)
         runs[f] = out
         if args.rows:
-            with open(args.out / f"rows_{f}.jsonl", "w") as fh:
-                for r in out.rows:
-                    fh.write(json.dumps({k: v for k, v in r.items() if k != "error_trace"}, default=_plain) + "\n")
+            (args.out / f"per_target_{f}.csv").write_text(per_target_csv(out.rows))
         m = out.summary["metrics"]
         print(f"{f:14s} AR_MSPD {m['ar_mspd']:.3f} AR_MSSD {m['ar_mssd']:.3f} ADD-S {m['recall_adds_0.1d']:.3f} "
               f"median rot {m['rot_err_deg_median']}", flush=True)
