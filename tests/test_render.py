@@ -16,11 +16,13 @@ def test_box_face_mask_depth_normals_are_analytic(renderer, camera, box_model):
     (u0, v0), (u1, v1) = corners
     expected = np.zeros((480, 640), bool)
     expected[int(np.ceil(v0 - 0.5)):int(np.ceil(v1 - 0.5)), int(np.ceil(u0 - 0.5)):int(np.ceil(u1 - 0.5))] = True
+    # With normals the frame is drawn by OpenGL, without by the CPU rasteriser: both exact.
+    for out in (res, renderer.render(camera, [(box_model, pose)])):
+        mask = out.mask == 1
+        assert np.sum(mask ^ expected) == 0
+        np.testing.assert_allclose(out.depth[mask], 483.0, atol=1e-3)
+        assert np.all(out.depth[~mask] == 0)
     mask = res.mask == 1
-    assert np.sum(mask ^ expected) <= 0.01 * expected.sum()
-    assert np.sum(mask ^ expected) == 0
-    np.testing.assert_allclose(res.depth[mask], 483.0, atol=1e-3)
-    assert np.all(res.depth[~mask] == 0)
     interior = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     np.testing.assert_allclose(res.normals[interior], np.tile([0, 0, -1.0], (interior.sum(), 1)), atol=1e-5)
 
@@ -97,7 +99,7 @@ def test_many_poses_reuse_uploaded_meshes(renderer, camera, lmo_models):
     counts = []
     for k in range(20):
         pose = Pose.from_rotvec([0.1 * k, 0.2, 0.0], [0, 0, 600.0 + 10 * k])
-        counts.append(renderer.render_mask(camera, m, pose).sum())
+        counts.append((renderer.render(camera, [(m, pose)], normals=True).mask > 0).sum())  # normals: drawn by GL
     assert len(renderer._meshes) <= before + 1
     assert counts[0] > counts[-1] > 0  # farther away: smaller
 
@@ -120,10 +122,10 @@ def test_two_renderers_in_one_process_do_not_mix(camera, sphere_model, box_model
     from finepose.render import Renderer
 
     a = Renderer()
-    first = a.render(camera, [(sphere_model, look_at_pose(500.0))]).mask
+    first = a.render(camera, [(sphere_model, look_at_pose(500.0))], rgb=True).mask  # rgb: drawn by GL
     b = Renderer()
-    b.render(camera, [(box_model, look_at_pose(300.0))])
-    again = a.render(camera, [(sphere_model, look_at_pose(500.0))]).mask
+    b.render(camera, [(box_model, look_at_pose(300.0))], rgb=True)
+    again = a.render(camera, [(sphere_model, look_at_pose(500.0))], rgb=True).mask
     np.testing.assert_array_equal(first, again)
     assert first.sum() > 0
 
@@ -149,3 +151,41 @@ def test_hull_of_a_flat_mesh_is_every_vertex():
     square = ObjectModel(1, "square", np.array([[0, 0, 0], [10, 0, 0], [10, 10, 0], [0, 10, 0]], float),
                          np.array([[0, 1, 2], [0, 2, 3]]), np.tile([0.0, 0.0, 1.0], (4, 1)))
     assert len(square.hull_vertices) == 4
+
+
+def test_cpu_rasteriser_gives_the_gl_pixels(renderer, camera, lmo_models, box_model, sphere_model):
+    # Geometry-only renders are scan-converted on the CPU; OpenGL (llvmpipe) draws the rest. Both
+    # snap vertices to 1/256 px and sample pixel centres, so the silhouettes agree pixel for pixel.
+    from scipy.spatial.transform import Rotation
+
+    from finepose.render.raster import rasterize
+
+    rng = np.random.default_rng(5)
+    mismatched, covered = 0, 0
+    for k, model in enumerate(list(lmo_models.values())[:4]):
+        for m in (model, model.proxy()):
+            pose = Pose(Rotation.random(random_state=k).as_matrix(), np.array([rng.uniform(-60, 60), rng.uniform(-40, 40), rng.uniform(400, 1000)]))
+            win, (x0, y0) = renderer.render_window(camera, m, pose, normals=True)
+            cam = camera.window(x0, y0, win.mask.shape[1], win.mask.shape[0])
+            depth, ids = rasterize(cam, [(m, pose)])
+            mismatched += int(np.sum((ids > 0) != (win.mask > 0)))
+            covered += int(np.sum(win.mask > 0))
+            both = (ids > 0) & (win.mask > 0)
+            assert np.median(np.abs(depth[both] - win.depth[both])) < 0.01
+            assert np.all(depth[ids == 0] == 0)
+    assert covered > 10_000 and mismatched <= 1e-4 * covered
+    # Mutual occlusion: the nearer object's id and depth where they overlap.
+    objs = [(box_model, look_at_pose(800.0)), (sphere_model, look_at_pose(400.0, offset_xy=(20.0, 0.0)))]
+    gl = renderer.render(camera, objs, normals=True)
+    depth, ids = rasterize(camera, objs)
+    np.testing.assert_array_equal(ids, gl.mask)
+    np.testing.assert_allclose(depth, gl.depth, atol=0.05)
+
+
+def test_objects_crossing_the_near_plane_are_clipped_by_gl(renderer, camera, box_model):
+    # A box reaching behind the near plane cannot be projected vertex by vertex: OpenGL clips it.
+    pose = look_at_pose(20.0)
+    assert not renderer._unclipped([(box_model, pose)])
+    res = renderer.render(camera, [(box_model, pose)])
+    assert (res.mask > 0).sum() > 0.5 * res.mask.size
+    assert renderer._unclipped([(box_model, look_at_pose(500.0))])

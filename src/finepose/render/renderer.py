@@ -1,4 +1,7 @@
-"""Offscreen OpenGL renderer (moderngl, headless EGL): instance mask, depth, normals, shaded RGB.
+"""Offscreen renderer: instance mask, depth, normals, shaded RGB. Shaded frames (normals, colour)
+are drawn by OpenGL (moderngl, headless EGL); mask and depth alone, the silhouettes that LM-ICP
+and the restarts ask for by the thousand, are scan-converted on the CPU with the same pixel rules
+(:mod:`finepose.render.raster`).
 
 Projection is the pinhole ``u = fx x/z + s y/z + cx`` with BOP's pixel convention: pixel ``(i, j)``
 spans ``[i, i+1) x [j, j+1)``, so its centre is at ``(i + 0.5, j + 0.5)`` and a point at ``u`` lands
@@ -215,10 +218,27 @@ class Renderer:
     def render(self, camera: Camera, objects: Sequence[tuple[ObjectModel, Pose]], **kwargs) -> RenderResult:
         """Render ``objects`` (model, pose) pairs into one frame with mutual occlusion.
 
-        See :meth:`_render` for the arguments. The renderer's own GL context is made current for the
-        call, so several renderers can live in one process."""
+        See :meth:`_render` for the arguments. Mask and depth alone (neither ``normals`` nor ``rgb``)
+        are scan-converted on the CPU (:func:`~finepose.render.raster.rasterize`, the same pixels,
+        without llvmpipe's fixed cost per draw) when every object lies within the clipping range;
+        otherwise the renderer's own GL context is made current for the call, so several renderers
+        can live in one process."""
+        if not (kwargs.get("normals") or kwargs.get("rgb")) and self._unclipped(objects):
+            from finepose.render.raster import rasterize
+
+            depth, mask = rasterize(camera, objects)
+            return RenderResult(mask=mask, depth=depth)
         self._activate()
         return self._render(camera, objects, **kwargs)
+
+    def _unclipped(self, objects: Sequence[tuple[ObjectModel, Pose]]) -> bool:
+        """Whether every object lies wholly between the near and far planes (nothing to clip)."""
+        near, far = self.near_far
+        for model, pose in objects:
+            z = pose.apply(model.hull_vertices)[:, 2]
+            if z.min() <= near or z.max() >= far:
+                return False
+        return True
 
     def _activate(self) -> None:
         # Making a context current costs about a millisecond on llvmpipe: only switch when another
