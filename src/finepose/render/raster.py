@@ -101,10 +101,12 @@ def rasterize(camera: Camera, objects: Sequence[tuple[ObjectModel, Pose]]) -> tu
     Every vertex must lie in front of the camera (z > 0)."""
     depth = np.full((camera.height, camera.width), np.inf)
     ids = np.zeros((camera.height, camera.width), np.int32)
-    K = np.asarray(camera.K, np.float64)
+    # Fresh writable copies of the small arrays (a Pose's are read-only): numba compiles one
+    # specialisation per argument type, read-only flag included.
+    K = np.array(camera.K, np.float64)
     for i, (model, pose) in enumerate(objects):
         # ObjectModel keeps float32 vertices and int32 faces, C-ordered: passed as they are.
-        _rasterize_into(model.vertices, model.faces, np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64), K, i + 1,
+        _rasterize_into(model.vertices, model.faces, np.array(pose.R, np.float64), np.array(pose.t, np.float64), K, i + 1,
                         depth, ids)
     depth[ids == 0] = 0.0
     return depth.astype(np.float32), ids
