@@ -82,6 +82,7 @@ def _rasterize_into(verts: np.ndarray, faces: np.ndarray, R: np.ndarray, t: np.n
         bias0 = 0 if (e0a > 0 or (e0a == 0 and e0b > 0)) else -1
         bias1 = 0 if (e1a > 0 or (e1a == 0 and e1b > 0)) else -1
         bias2 = 0 if (e2a > 0 or (e2a == 0 and e2b > 0)) else -1
+        step0, step1, step2 = e0a * one, e1a * one, e2a * one  # w_k's change one pixel to the right
         za, zb, zc = inv_z[a], inv_z[b], inv_z[c]
         inv_area = 1.0 / area
         for yi in range(lo_y, hi_y + 1):
@@ -98,9 +99,9 @@ def _rasterize_into(verts: np.ndarray, faces: np.ndarray, R: np.ndarray, t: np.n
                         if z < depth[yi, xi]:
                             depth[yi, xi] = z
                             ids[yi, xi] = instance_id
-                w0 += (by - cy_) * one
-                w1 += (cy_ - ay) * one
-                w2 += (ay - by) * one
+                w0 += step0
+                w1 += step1
+                w2 += step2
     return None
 
 

@@ -223,7 +223,14 @@ class Renderer:
         without llvmpipe's fixed cost per draw) when every object lies within the clipping range;
         otherwise the renderer's own GL context is made current for the call, so several renderers
         can live in one process."""
-        if not (kwargs.get("normals") or kwargs.get("rgb")) and self._unclipped(objects):
+        return self._draw(camera, objects, None, **kwargs)
+
+    def _draw(self, camera: Camera, objects: Sequence[tuple[ObjectModel, Pose]], unclipped: bool | None,
+              **kwargs) -> RenderResult:
+        """:meth:`render`, told whether every object lies within the clipping range (None: not yet
+        known, checked only for a geometry-only frame)."""
+        geometry_only = not (kwargs.get("normals") or kwargs.get("rgb"))
+        if geometry_only and (self._unclipped(objects) if unclipped is None else unclipped):
             from finepose.render.raster import rasterize
 
             depth, mask = rasterize(camera, objects)
@@ -231,14 +238,14 @@ class Renderer:
         self._activate()
         return self._render(camera, objects, **kwargs)
 
+    def _in_range(self, points_cam: np.ndarray) -> bool:
+        """Whether camera-frame points (N, 3) all lie between the near and far planes."""
+        z = points_cam[:, 2]
+        return bool(z.min() > self.near_far[0] and z.max() < self.near_far[1])
+
     def _unclipped(self, objects: Sequence[tuple[ObjectModel, Pose]]) -> bool:
         """Whether every object lies wholly between the near and far planes (nothing to clip)."""
-        near, far = self.near_far
-        for model, pose in objects:
-            z = pose.apply(model.hull_vertices)[:, 2]
-            if z.min() <= near or z.max() >= far:
-                return False
-        return True
+        return all(self._in_range(pose.apply(model.hull_vertices)) for model, pose in objects)
 
     def _activate(self) -> None:
         # Making a context current costs about a millisecond on llvmpipe: only switch when another
@@ -331,7 +338,8 @@ class Renderer:
         (the BOP toolkit's 3x canvas, for example). Returns the render and the window's top-left
         pixel ``(x0, y0)`` in image coordinates; window pixel ``(u, v)`` is image pixel
         ``(u + x0, v + y0)``. Extra keyword arguments go to :meth:`render`."""
-        x0, y0, x1, y1 = silhouette_window(camera, model, pose, self.near_far[0], margin_px)
+        hull_cam = pose.apply(model.hull_vertices)  # the window and the clipping check both need it
+        x0, y0, x1, y1 = points_window(camera, hull_cam, self.near_far[0], margin_px)
         if bounds is not None:
             x0, y0 = max(x0, bounds[0]), max(y0, bounds[1])
             x1, y1 = min(x1, bounds[2]), min(y1, bounds[3])
@@ -339,7 +347,7 @@ class Renderer:
             empty = RenderResult(mask=np.zeros((1, 1), np.int32), depth=np.zeros((1, 1), np.float32))
             return empty, (0, 0)
         win = camera.window(x0, y0, x1 - x0, y1 - y0)
-        return self.render(win, [(model, pose)], **kwargs), (x0, y0)
+        return self._draw(win, [(model, pose)], self._in_range(hull_cam), **kwargs), (x0, y0)
 
     def render_mask(self, camera: Camera, model: ObjectModel, pose: Pose) -> np.ndarray:
         """Boolean silhouette (H, W) of one model."""
