@@ -701,3 +701,23 @@ def test_lm_icp_median_is_numpys():
         for _ in range(50):
             x = np.abs(rng.normal(size=n)) * rng.uniform(0.1, 10.0)
             assert _median(x) == float(np.median(x))
+
+
+def test_window_iou_counts_silhouette_far_outside_the_mask_at_its_weight():
+    """A 20 x 20 px mask and a silhouette that also covers the 10 columns beside it: the columns
+    more than 3 px from the mask (7 of the 10) count ``far_weight`` in the union."""
+    from types import SimpleNamespace
+
+    from finepose.fine.evidence import Evidence
+    from finepose.fine.refine import window_iou
+
+    mask = np.zeros((40, 60), bool)
+    mask[10:30, 10:30] = True
+    sil = np.zeros((30, 40), np.uint8)  # a window render whose top-left pixel is (5, 5)
+    sil[5:25, 5:35] = 1
+    res = SimpleNamespace(mask=sil)
+    far = Evidence(mask, None, None, None).far_outside
+    assert far[20, 33] and not far[20, 32] and not mask[20, 30:33].any()
+    assert window_iou(res, (5, 5), mask) == pytest.approx(400 / 600)
+    assert window_iou(res, (5, 5), mask, far=far, far_weight=0.5) == pytest.approx(400 / (600 - 0.5 * 140))
+    assert window_iou(res, (5, 5), mask, far=far, far_weight=1.0) == pytest.approx(400 / 600)

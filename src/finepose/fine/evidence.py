@@ -9,6 +9,7 @@ the box: surely background; the model's rendered colours as certain foreground).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -27,6 +28,9 @@ CUT_BORDER_PX = 0.6
 # Regions and holes of a mask smaller than this (px) are left out of its outline: a pixel-wide gap
 # comes and goes with a fraction of a pixel's motion.
 MIN_LOOP_AREA_PX = 16.0
+# Silhouette pixels farther than this (px) from the object's mask are where something nobody
+# segmented may hide the object (see :func:`finepose.fine.refine.window_iou`'s ``far_weight``).
+FAR_OUTSIDE_PX = 3.0
 
 
 @dataclass
@@ -36,6 +40,13 @@ class Evidence:
     sampled: Contour          # evenly resampled, for the shape features
     box: tuple[float, float, float, float] | None
     hidden: np.ndarray | None = None  # (H, W) bool: where the object may lie under other things seen (render.contour.hidden_region)
+
+    @cached_property
+    def far_outside(self) -> np.ndarray:
+        """(H, W) bool: the pixels farther than :data:`FAR_OUTSIDE_PX` from the mask."""
+        import cv2
+
+        return cv2.distanceTransform((~self.mask).astype(np.uint8), cv2.DIST_L2, 3) > FAR_OUTSIDE_PX
 
 
 def _largest_component(mask: np.ndarray, prefer: np.ndarray | None = None) -> np.ndarray:

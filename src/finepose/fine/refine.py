@@ -39,11 +39,17 @@ SHADING_FINISH_IOU_SLACK = 0.01
 # The shading depth probe (``refine(shading_depth_px=...)``): the same two for its depth refits.
 SHADING_DEPTH_GAIN = 0.03
 SHADING_DEPTH_IOU_SLACK = 0.005
+# The fit score's overlap: the weight of silhouette pixels far outside the mask
+# (:data:`~finepose.fine.evidence.FAR_OUTSIDE_PX`) in its union.
+FAR_OUTSIDE_WEIGHT = 0.5
 
 
-def window_iou(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarray | None = None) -> float:
+def window_iou(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarray | None = None,
+               far: np.ndarray | None = None, far_weight: float = 1.0) -> float:
     """IoU of a window render's silhouette (top-left pixel ``offset``) with a mask (H, W); the
-    silhouette's pixels in ``hidden`` (H, W; where other things are seen) do not count."""
+    silhouette's pixels in ``hidden`` (H, W; where other things are seen) do not count. With
+    ``far`` (H, W bool, outside the mask), the silhouette's pixels there count ``far_weight`` in
+    the union instead of 1."""
     x0, y0 = offset
     H, W = mask.shape
     h, w = res.mask.shape
@@ -52,7 +58,9 @@ def window_iou(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarra
     if hidden is not None and sil.size:
         sil = sil & ~(hidden[iy0:iy1, ix0:ix1] & ~mask[iy0:iy1, ix0:ix1])
     inter = int(np.logical_and(sil, mask[iy0:iy1, ix0:ix1]).sum()) if sil.size else 0
-    union = int(mask.sum()) + int(sil.sum()) - inter  # in the image: no mask can show what is off it
+    union = float(mask.sum()) + int(sil.sum()) - inter  # in the image: no mask can show what is off it
+    if far is not None and sil.size:
+        union -= (1.0 - far_weight) * int(np.logical_and(sil, far[iy0:iy1, ix0:ix1]).sum())
     return float(inter / union) if union else 0.0
 
 
@@ -150,22 +158,28 @@ def evidence_re_rmse(contour: Contour, ev: Evidence) -> tuple[float, float]:
 
 def _fit(renderer, camera, model, pose, ev: Evidence, edges, n_points: int = 120):
     """(combined score, silhouette IoU with the evidence's mask, edge support, model contour or None)
-    from one render: the combination ranks hypotheses and is the confidence reported; edge support
-    is the share of the silhouette's contour that an image edge running the same way backs.
-    Silhouette pixels and contour points in ``ev.hidden`` (under other things seen) do not count."""
+    from one render: the combination (the mean of the silhouette's overlap with the mask, its
+    pixels far outside it counted at :data:`FAR_OUTSIDE_WEIGHT`, and the edge support) ranks
+    hypotheses and is the confidence reported; edge support is the share of the silhouette's
+    contour that an image edge running the same way backs. Silhouette pixels and contour points in
+    ``ev.hidden`` (under other things seen) do not count."""
     hidden = ev.hidden
     res, offset = renderer.render_window(camera, model, pose, margin_px=1)
     iou = window_iou(res, offset, ev.mask, hidden)
+    # The score's overlap forgives silhouette pixels far outside the mask in part: something nobody
+    # segmented (a distractor, an object not in the library) hides a whole region of an object,
+    # while a wrong pose's excess mostly runs along the mask's edge.
+    overlap = window_iou(res, offset, ev.mask, hidden, ev.far_outside, FAR_OUTSIDE_WEIGHT)
     try:
         c = contour_from_render(res, offset, camera, pose, n_points, model.name)
     except FineposeError:
-        return 0.5 * iou, iou, 0.0, None
+        return 0.5 * overlap, iou, 0.0, None
     normals = np.column_stack([np.sin(c.tangents), -np.cos(c.tangents)])
     vis = ~c.occluded
     if hidden is not None:
         vis &= ~pixel_values(hidden, c.points)
     sup = edges.support(c.points[vis], normals[vis])
-    return 0.5 * (iou + sup), iou, sup, c
+    return 0.5 * (overlap + sup), iou, sup, c
 
 
 def shading_agreement(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, image: np.ndarray) -> float:
