@@ -721,3 +721,28 @@ def test_window_iou_counts_silhouette_far_outside_the_mask_at_its_weight():
     assert window_iou(res, (5, 5), mask) == pytest.approx(400 / 600)
     assert window_iou(res, (5, 5), mask, far=far, far_weight=0.5) == pytest.approx(400 / (600 - 0.5 * 140))
     assert window_iou(res, (5, 5), mask, far=far, far_weight=1.0) == pytest.approx(400 / 600)
+
+
+def test_fit_score_forgives_a_hidden_region_only_for_a_given_mask(renderer, camera, box_model):
+    """A box whose right third something unsegmented hides: at the true pose the score's overlap
+    counts the silhouette far outside the mask at half weight when the mask was given (an
+    instance segmentation's), at full weight when refine segmented it itself; the IoU is the same."""
+    from finepose.fine.evidence import EdgeMap
+    from finepose.fine.refine import FAR_OUTSIDE_WEIGHT, _fit
+
+    truth = Pose.from_rotvec([0.5, 0.6, 0.2], [0.0, 0.0, 600.0])
+    whole = _mask(renderer, camera, box_model, truth)
+    xs = np.nonzero(whole)[1]
+    mask = whole & (np.arange(whole.shape[1]) < xs.min() + 0.65 * np.ptp(xs))[None, :]
+    image = mask[..., None].repeat(3, 2).astype(np.uint8) * 200
+    edges = EdgeMap(image)
+    scores = {}
+    for given in (False, True):
+        ev = gather_evidence(mask, None, 120, given=given)
+        score, iou, sup, _ = _fit(renderer, camera, box_model.proxy(), truth, ev, edges)
+        assert iou == pytest.approx(mask.sum() / whole.sum(), abs=0.01)
+        far = (whole & ev.far_outside).sum()
+        want = mask.sum() / (whole.sum() - (1 - FAR_OUTSIDE_WEIGHT) * far) if given else iou
+        assert score == pytest.approx(0.5 * (want + sup), abs=1e-9)
+        scores[given] = score
+    assert scores[True] > scores[False] + 0.05

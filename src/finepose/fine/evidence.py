@@ -40,6 +40,7 @@ class Evidence:
     sampled: Contour          # evenly resampled, for the shape features
     box: tuple[float, float, float, float] | None
     hidden: np.ndarray | None = None  # (H, W) bool: where the object may lie under other things seen (render.contour.hidden_region)
+    given: bool = False  # the mask came with the image (an instance segmentation), not from segmenting it here
 
     @cached_property
     def far_outside(self) -> np.ndarray:
@@ -297,10 +298,11 @@ def segment_object(
 
 
 def gather_evidence(mask: np.ndarray, box: tuple[float, float, float, float] | None, n_points: int,
-                    occluders: np.ndarray | None = None) -> Evidence:
+                    occluders: np.ndarray | None = None, given: bool = False) -> Evidence:
     """Dense and sampled contours of a visible mask; stretches on the image border, along the
     box border or next to ``occluders`` (H, W bool: other things seen in front, e.g. the other
-    objects' masks) are flagged occluded (the object may go on past them)."""
+    objects' masks) are flagged occluded (the object may go on past them). ``given``: the mask
+    came with the image (:attr:`Evidence.given`)."""
     if mask.sum() < MIN_MASK_PX:
         raise FineposeError(f"the object's mask has {int(mask.sum())} pixels (fewer than {MIN_MASK_PX}): too small to align")
     ys, xs = np.nonzero(mask)
@@ -312,7 +314,7 @@ def gather_evidence(mask: np.ndarray, box: tuple[float, float, float, float] | N
         hidden = hidden_region(occluders, mask)  # once for both contours
         dense.occluded |= pixel_values(hidden, dense.points)
         sampled.occluded |= pixel_values(hidden, sampled.points)
-    return Evidence(mask=mask, dense=dense, sampled=sampled, box=box, hidden=hidden)
+    return Evidence(mask=mask, dense=dense, sampled=sampled, box=box, hidden=hidden, given=given)
 
 
 def extra_outline(ev: Evidence, spacing_px: float, holes: bool = True) -> tuple[Contour, np.ndarray] | None:

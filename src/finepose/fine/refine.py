@@ -39,7 +39,7 @@ SHADING_FINISH_IOU_SLACK = 0.01
 # The shading depth probe (``refine(shading_depth_px=...)``): the same two for its depth refits.
 SHADING_DEPTH_GAIN = 0.03
 SHADING_DEPTH_IOU_SLACK = 0.005
-# The fit score's overlap: the weight of silhouette pixels far outside the mask
+# The fit score's overlap with a given mask: the weight of silhouette pixels far outside it
 # (:data:`~finepose.fine.evidence.FAR_OUTSIDE_PX`) in its union.
 FAR_OUTSIDE_WEIGHT = 0.5
 
@@ -158,18 +158,20 @@ def evidence_re_rmse(contour: Contour, ev: Evidence) -> tuple[float, float]:
 
 def _fit(renderer, camera, model, pose, ev: Evidence, edges, n_points: int = 120):
     """(combined score, silhouette IoU with the evidence's mask, edge support, model contour or None)
-    from one render: the combination (the mean of the silhouette's overlap with the mask, its
-    pixels far outside it counted at :data:`FAR_OUTSIDE_WEIGHT`, and the edge support) ranks
+    from one render: the combination (the mean of the silhouette's overlap with the mask — for a
+    given mask its pixels far outside it counted at :data:`FAR_OUTSIDE_WEIGHT` — and the edge support) ranks
     hypotheses and is the confidence reported; edge support is the share of the silhouette's
     contour that an image edge running the same way backs. Silhouette pixels and contour points in
     ``ev.hidden`` (under other things seen) do not count."""
     hidden = ev.hidden
     res, offset = renderer.render_window(camera, model, pose, margin_px=1)
     iou = window_iou(res, offset, ev.mask, hidden)
-    # The score's overlap forgives silhouette pixels far outside the mask in part: something nobody
-    # segmented (a distractor, an object not in the library) hides a whole region of an object,
-    # while a wrong pose's excess mostly runs along the mask's edge.
-    overlap = window_iou(res, offset, ev.mask, hidden, ev.far_outside, FAR_OUTSIDE_WEIGHT)
+    # With a given mask the score's overlap forgives silhouette pixels far outside it in part: there
+    # something nobody segmented (a distractor, an object not in the library) hides a whole region
+    # of the object, while a wrong pose's excess mostly runs along the mask's edge. A mask segmented
+    # here can be wrong by whole regions itself, and there forgiving them lost (real LM-O box tier
+    # AR_MSPD 0.664 -> 0.658).
+    overlap = window_iou(res, offset, ev.mask, hidden, ev.far_outside, FAR_OUTSIDE_WEIGHT) if ev.given else iou
     try:
         c = contour_from_render(res, offset, camera, pose, n_points, model.name)
     except FineposeError:
@@ -616,7 +618,7 @@ def refine(
         else:
             seed_pose = box_aligned_pose(camera, model, init_pose, box) if box is not None else init_pose
             obs = segment_object(image, camera, model, seed_pose, renderer, box, **segmentation)
-        ev = gather_evidence(obs, box, n_points, occluders)
+        ev = gather_evidence(obs, box, n_points, occluders, given=mask is not None)
     except FineposeError as exc:
         return failed(str(exc))
 
