@@ -159,10 +159,10 @@ def evidence_re_rmse(contour: Contour, ev: Evidence) -> tuple[float, float]:
 def _fit(renderer, camera, model, pose, ev: Evidence, edges, n_points: int = 120):
     """(combined score, silhouette IoU with the evidence's mask, edge support, model contour or None)
     from one render: the combination (the mean of the silhouette's overlap with the mask — for a
-    given mask its pixels far outside it counted at :data:`FAR_OUTSIDE_WEIGHT` — and the edge support) ranks
-    hypotheses and is the confidence reported; edge support is the share of the silhouette's
-    contour that an image edge running the same way backs. Silhouette pixels and contour points in
-    ``ev.hidden`` (under other things seen) do not count."""
+    given mask its pixels far outside it counted at :data:`FAR_OUTSIDE_WEIGHT` — and the edge
+    support) ranks hypotheses and is the confidence reported; edge support is the share of the
+    silhouette's contour that an image edge running the same way backs. Silhouette pixels and
+    contour points in ``ev.hidden`` (under other things seen) do not count."""
     hidden = ev.hidden
     res, offset = renderer.render_window(camera, model, pose, margin_px=1)
     iou = window_iou(res, offset, ev.mask, hidden)
