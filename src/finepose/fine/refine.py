@@ -44,12 +44,10 @@ SHADING_DEPTH_IOU_SLACK = 0.005
 FAR_OUTSIDE_WEIGHT = 0.5
 
 
-def window_iou(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarray | None = None,
-               far: np.ndarray | None = None, far_weight: float = 1.0) -> float:
-    """IoU of a window render's silhouette (top-left pixel ``offset``) with a mask (H, W); the
-    silhouette's pixels in ``hidden`` (H, W; where other things are seen) do not count. With
-    ``far`` (H, W bool, outside the mask), the silhouette's pixels there count ``far_weight`` in
-    the union instead of 1."""
+def _overlap_counts(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarray | None = None,
+                    far: np.ndarray | None = None) -> tuple[int, int, int]:
+    """(intersection, union, silhouette pixels in ``far``) of a window render's silhouette (top-left
+    pixel ``offset``) and a mask (H, W), the silhouette's pixels in ``hidden`` left out."""
     x0, y0 = offset
     H, W = mask.shape
     h, w = res.mask.shape
@@ -58,10 +56,23 @@ def window_iou(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarra
     if hidden is not None and sil.size:
         sil = sil & ~(hidden[iy0:iy1, ix0:ix1] & ~mask[iy0:iy1, ix0:ix1])
     inter = int(np.logical_and(sil, mask[iy0:iy1, ix0:ix1]).sum()) if sil.size else 0
-    union = float(mask.sum()) + int(sil.sum()) - inter  # in the image: no mask can show what is off it
-    if far is not None and sil.size:
-        union -= (1.0 - far_weight) * int(np.logical_and(sil, far[iy0:iy1, ix0:ix1]).sum())
+    union = int(mask.sum()) + int(sil.sum()) - inter  # in the image: no mask can show what is off it
+    n_far = int(np.logical_and(sil, far[iy0:iy1, ix0:ix1]).sum()) if (far is not None and sil.size) else 0
+    return inter, union, n_far
+
+
+def _weighted_iou(inter: int, union: int, n_far: int, far_weight: float) -> float:
+    union = union - (1.0 - far_weight) * n_far
     return float(inter / union) if union else 0.0
+
+
+def window_iou(res, offset: tuple[int, int], mask: np.ndarray, hidden: np.ndarray | None = None,
+               far: np.ndarray | None = None, far_weight: float = 1.0) -> float:
+    """IoU of a window render's silhouette (top-left pixel ``offset``) with a mask (H, W); the
+    silhouette's pixels in ``hidden`` (H, W; where other things are seen) do not count. With
+    ``far`` (H, W bool, outside the mask), the silhouette's pixels there count ``far_weight`` in
+    the union instead of 1."""
+    return _weighted_iou(*_overlap_counts(res, offset, mask, hidden, far), far_weight)
 
 
 def silhouette_iou(renderer: Renderer, camera: Camera, model: ObjectModel, pose: Pose, mask: np.ndarray,
@@ -165,13 +176,14 @@ def _fit(renderer, camera, model, pose, ev: Evidence, edges, n_points: int = 120
     contour points in ``ev.hidden`` (under other things seen) do not count."""
     hidden = ev.hidden
     res, offset = renderer.render_window(camera, model, pose, margin_px=1)
-    iou = window_iou(res, offset, ev.mask, hidden)
     # With a given mask the score's overlap forgives silhouette pixels far outside it in part: there
     # something nobody segmented (a distractor, an object not in the library) hides a whole region
     # of the object, while a wrong pose's excess mostly runs along the mask's edge. A mask segmented
     # here can be wrong by whole regions itself, and there forgiving them lost (real LM-O box tier
-    # AR_MSPD 0.664 -> 0.658).
-    overlap = window_iou(res, offset, ev.mask, hidden, ev.far_outside, FAR_OUTSIDE_WEIGHT) if ev.given else iou
+    # AR_MSPD 0.664 -> 0.658). One count serves both the IoU and the overlap.
+    inter, union, n_far = _overlap_counts(res, offset, ev.mask, hidden, ev.far_outside if ev.given else None)
+    iou = _weighted_iou(inter, union, 0, 1.0)
+    overlap = _weighted_iou(inter, union, n_far, FAR_OUTSIDE_WEIGHT)  # n_far is 0 without a given mask: the IoU
     try:
         c = contour_from_render(res, offset, camera, pose, n_points, model.name)
     except FineposeError:
