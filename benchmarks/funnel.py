@@ -58,7 +58,7 @@ def main() -> None:
         image = im.read_rgb()
         props = propose_regions(image, im.camera, library, {o: models[o].diameter_mm for o in models},
                                 obj_ids=list(models), per_object=opt.per_object, depth_range_mm=opt.depth_range_mm)
-        planned = {id(p) for p, _ in _plan(props, models, opt)}
+        planned = {id(p) for p, _ in _plan(props, library, models, opt)}
         chosen: dict[int, int | None] = {}
         for g in im.gt:
             if g.visib_fract < 0.1 or g.obj_id not in models:

@@ -260,3 +260,32 @@ def test_colour_layout_finds_the_view_and_roll(renderer, camera, lmo_models, sma
                                  appearance_weight=0.0, iou_weight=0.0, colour_layout_weight=1.0)[0]
         found += M.rotation_error_deg(best.pose.R, truth.R) < 20.0
     assert found >= 2
+
+
+def test_silhouette_fit_tells_an_object_from_other_shapes(renderer, camera, lmo_models, small_library):
+    """A rendered object's mask, turned by a roll, is outlined by one of its views (IoU above 0.75 at the library's 32 px);
+    shapes no view shows (a thin bar, a ring) and an empty mask fit poorly. The pipeline refines
+    proposals in the order of score x fit ** 2, so the object's region goes before an equally
+    strong ring."""
+    import cv2
+
+    from finepose.coarse.identify import silhouette_fit
+    from finepose.pipeline import PipelineOptions, _plan
+    from finepose.propose.proposal import Proposal, mask_box
+
+    truth = viewpoint_to_pose(Viewpoint(70.0, 30.0, 30.0, 700.0))
+    obj = renderer.render_mask(camera, lmo_models[9], truth) > 0
+    fit_obj = silhouette_fit(small_library, obj, mask_box(obj))
+    assert fit_obj > 0.75  # 32 px crops, views ~20 deg apart
+    assert silhouette_fit(small_library, obj, mask_box(obj), obj_ids=[9]) == pytest.approx(fit_obj)
+    bar = np.zeros_like(obj)
+    bar[200:212, 200:420] = True
+    ring = cv2.circle(np.zeros(obj.shape, np.uint8), (320, 240), 80, 1, thickness=14) > 0
+    for other in (bar, ring):
+        assert silhouette_fit(small_library, other, mask_box(other)) < 0.5 * fit_obj
+    assert silhouette_fit(small_library, np.zeros_like(obj), (0.0, 0.0, 1.0, 1.0)) == 0.0
+    models = {k: lmo_models[k] for k in (1, 5, 9)}
+    props = [Proposal(ring, mask_box(ring), 10.0, [(9, 1.0)]), Proposal(obj, mask_box(obj), 9.0, [(9, 1.0)])]
+    for power, first in ((2.0, obj), (0.0, ring)):
+        plan = _plan(props, small_library, models, PipelineOptions(plan_fit_power=power, max_refine=1))
+        assert len(plan) == 1 and plan[0][0].mask is first

@@ -86,6 +86,13 @@ class PipelineOptions:
             5 deg, 3 deg and 5 px.
         max_refine: at most this many (proposal, object) pairs are refined per image, the
             strongest proposals first (bounds the time per image).
+        plan_fit_power: the proposals are refined in the order of their score times their
+            :func:`~finepose.coarse.identify.silhouette_fit` (how well some view of a candidate
+            outlines the mask, 0..1) to this power: the slots go to regions shaped like one of the
+            objects before the distractors and patches of background that stand out as much
+            (measured on 30 synthetic images each, 8 slots per image: targets with a refined
+            proposal covering them, YCB meshes 85 -> 92 / 94 / 94 / 87 of 136 with power 1 / 2 /
+            4 / 8, LM-O models 101 -> 104 / 103 / 102 / 102 of 114; 0: by the score alone).
         max_iterations: LM-ICP iterations per refinement.
         screen_iterations: LM-ICP iterations of each hypothesis before the best are finished.
         finalists: hypotheses finished per refinement (the best screened ones).
@@ -122,6 +129,7 @@ class PipelineOptions:
     choice_gradient_weight: float = 1.0
     choice_shading_weight: float = 0.5
     max_refine: int = 8
+    plan_fit_power: float = 2.0
     max_iterations: int = 15
     screen_iterations: int = 8
     finalists: int = 1
@@ -182,7 +190,7 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
         proposals = propose_regions(image, camera, library, {o: models[o].diameter_mm for o in lib_ids}, obj_ids=lib_ids,
                                     per_object=opt.per_object, depth_range_mm=opt.depth_range_mm,
                                     threads=pool.processes if pool is not None else 1)
-    plan = _plan(proposals, models, opt)
+    plan = _plan(proposals, library, models, opt)
     if pool is not None and len(plan) > 1:
         per_proposal = pool.map(image, camera, plan, opt)
     else:
@@ -201,12 +209,24 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
     return kept
 
 
-def _plan(proposals: Sequence[Proposal], models, opt: PipelineOptions) -> list[tuple[Proposal, int]]:
-    """The proposals to identify and refine, strongest first, each with how many of its candidate
-    objects to refine (``candidates``, fewer where it has fewer), at most ``max_refine`` pairs."""
+def _plan(proposals: Sequence[Proposal], library: Library, models, opt: PipelineOptions) -> list[tuple[Proposal, int]]:
+    """The proposals to identify and refine, strongest first (see ``plan_fit_power``), each with
+    how many of its candidate objects to refine (``candidates``, fewer where it has fewer), at most
+    ``max_refine`` pairs."""
+    from finepose.coarse.identify import silhouette_fit
+
+    def strength(p: Proposal) -> float:
+        if not opt.plan_fit_power:
+            return p.score
+        cands = [o for o in p.obj_ids if o in models]
+        fit = silhouette_fit(library, p.mask, p.box, cands) if cands else 0.0
+        # A poorer fit lowers the strength either side of 0.
+        w = max(fit, 1e-3) ** opt.plan_fit_power
+        return p.score * w if p.score > 0 else p.score / w
+
     plan: list[tuple[Proposal, int]] = []
     n = 0
-    for p in sorted(proposals, key=lambda p: -p.score):
+    for p in sorted(proposals, key=lambda p: -strength(p)):
         if n >= opt.max_refine:
             break
         k = min(opt.candidates, sum(o in models for o in p.obj_ids), opt.max_refine - n)
