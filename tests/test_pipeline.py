@@ -230,3 +230,22 @@ def test_find_objects_on_given_mask_proposals(scene, duck_ape_library, lmo_model
         for e in found:
             sym = lmo_models[e.obj_id].symmetry_transforms()[0]
             assert M.symmetric_rotation_error_deg(e.pose.R, truths[e.obj_id].R, sym) < 5.0
+
+
+def test_given_proposals_joined_by_the_classical_ones(scene, duck_ape_library, lmo_models, renderer):
+    """With ``classical_too`` the classical proposals join given ones (as the CNN's) in one plan:
+    an object the given proposals miss is found from the classical ones, one they hold is not
+    found twice."""
+    from finepose.pipeline import PipelineOptions
+    from finepose.propose import Proposal
+
+    image, cam, truths, masks = scene
+    models = {k: lmo_models[k] for k in (1, 9)}
+    props = [Proposal(masks[9], mask_box(masks[9]), 0.9, [(9, 0.9)], source="cnn")]
+    alone = find_objects(image, cam, duck_ape_library, models, proposals=props, renderer=renderer)
+    both = find_objects(image, cam, duck_ape_library, models, PipelineOptions(classical_too=True), proposals=props, renderer=renderer)
+    assert [e.obj_id for e in alone] == [9]
+    assert sorted(e.obj_id for e in both) == [1, 9]
+    for e in both:
+        sym = lmo_models[e.obj_id].symmetry_transforms()[0]
+        assert M.symmetric_rotation_error_deg(e.pose.R, truths[e.obj_id].R, sym) < 5.0

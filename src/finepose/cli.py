@@ -179,7 +179,7 @@ def demo_cmd(
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic scene (and of the refine tier's starting poses)."),
     tier: str = typer.Option("full", "--tier", help="full: find the objects from the images alone; refine: fine alignment from perturbed true poses."),
     features: str = typer.Option("ensemble", "--features", help="Refine tier: bhog, shape-context, chamfer, ensemble or none."),
-    proposals: str = typer.Option("classical", "--proposals", help="Full tier: region proposals from classical (colour superpixels + GrabCut) or cnn (the shipped network)."),
+    proposals: str = typer.Option("classical", "--proposals", help="Full tier: region proposals from classical (colour superpixels + GrabCut), cnn (the shipped network) or cnn+classical (both)."),
     workers: int = typer.Option(2, "--workers", help="Full tier: processes working on each image (1: this process alone)."),
 ) -> None:
     """Find the 8 LM-O objects in a real LM-O image and a synthetic scene shipped with the package."""
@@ -335,8 +335,8 @@ def _cnn_proposer(proposals: str, weights: Optional[Path], crf: bool, device: st
         if weights is not None:
             raise FineposeError("--weights is for --proposals cnn")
         return None
-    if proposals != "cnn":
-        raise FineposeError(f"--proposals must be classical or cnn, got {proposals!r}")
+    if proposals not in ("cnn", "cnn+classical"):
+        raise FineposeError(f"--proposals must be classical, cnn or cnn+classical, got {proposals!r}")
     _need_torch()
     from finepose.cnn import Segmenter, shipped_weights
     from finepose.cnn.crf import CrfParams
@@ -359,7 +359,7 @@ def estimate_cmd(
     features: str = typer.Option("none", "--features", help="Fine-alignment features: none, bhog, shape-context, chamfer, ensemble."),
     no_refine: bool = typer.Option(False, "--no-refine", help="Nearest-exemplar poses, without fine alignment."),
     image_id: Optional[int] = typer.Option(None, "--image-id", help="Entry of a whole scene_camera.json."),
-    proposals: str = typer.Option("classical", "--proposals", help="Region proposals: classical (colour superpixels + GrabCut) or cnn (--weights)."),
+    proposals: str = typer.Option("classical", "--proposals", help="Region proposals: classical (colour superpixels + GrabCut), cnn (--weights) or cnn+classical (both)."),
     weights: Optional[Path] = typer.Option(None, "--weights", help="CNN checkpoint for --proposals cnn (default: the shipped LM-O network)."),
     crf: bool = typer.Option(False, "--crf", help="Dense CRF on the CNN's masks."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda, for the CNN."),
@@ -377,7 +377,7 @@ def estimate_cmd(
     lib = Library.load(library)
     ms = lib.load_models(models)
     opts = PipelineOptions(per_object=per_object, max_refine=max_refine, features=features, refine=not no_refine,
-                           min_score=min_score)
+                           min_score=min_score, classical_too=proposals == "cnn+classical")
     proposer = _cnn_proposer(proposals, weights, crf, device, lib.object_ids, str(library))
     t = Table(title=f"finepose estimate: {len(files)} image(s), {len(ms)} objects in the library")
     for col in ("image", "object", "score", "t (mm)", "hidden", "time s"):

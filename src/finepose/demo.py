@@ -160,14 +160,14 @@ def run_demo(out_dir: str | Path, seed: int = 0, on_library: Callable[[int], Non
 
     ``proposals="cnn"`` takes the region proposals from the shipped CNN (and also writes its
     instance masks, ``real_cnn.png`` and ``synthetic_cnn.png``); ``classical`` from colour
-    superpixels and GrabCut. ``processes`` work on each image (see
+    superpixels and GrabCut; ``cnn+classical`` both. ``processes`` work on each image (see
     :class:`finepose.pipeline.ProposalPool`; 1: this process alone)."""
     from finepose.pipeline import PipelineOptions, find_objects, proposal_pool
     from finepose.render.overlay import draw_overlay
     from finepose.render.renderer import default_renderer
 
     segmenter = None
-    if proposals == "cnn":
+    if proposals in ("cnn", "cnn+classical"):
         from finepose.cnn import Segmenter, shipped_weights
 
         # Before the first render: torch's triton and Mesa's LLVM crash when Mesa loads first.
@@ -175,7 +175,7 @@ def run_demo(out_dir: str | Path, seed: int = 0, on_library: Callable[[int], Non
     elif proposals != "classical":
         from finepose.errors import FineposeError
 
-        raise FineposeError(f"--proposals must be classical or cnn, got {proposals!r}")
+        raise FineposeError(f"--proposals must be classical, cnn or cnn+classical, got {proposals!r}")
     models = demo_models()
     t0 = time.perf_counter()
     library, cached = demo_library(models, on_library)
@@ -189,7 +189,7 @@ def run_demo(out_dir: str | Path, seed: int = 0, on_library: Callable[[int], Non
     syn_image, syn_cam, syn_truth = _synthetic_scene(models, seed)
     renderer = default_renderer()
     reports, images = [], {}
-    opts = PipelineOptions()
+    opts = PipelineOptions(classical_too=proposals == "cnn+classical")
     with proposal_pool(library, models, processes) as pool:
         for name, image, camera, truths in (("real", real, cam, real_truth), ("synthetic", syn_image, syn_cam, syn_truth)):
             if on_scene is not None:

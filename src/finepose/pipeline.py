@@ -93,6 +93,13 @@ class PipelineOptions:
             (measured on 30 synthetic images each, 8 slots per image: targets with a refined
             proposal covering them, YCB meshes 85 -> 92 / 94 / 94 / 87 of 136 with power 1 / 2 /
             4 / 8, LM-O models 101 -> 104 / 103 / 102 / 102 of 114; 0: by the score alone).
+        classical_too: proposals given to :func:`find_objects` (e.g. the CNN's) are joined by the
+            classical ones, all planned together (real LM-O full tier with the shipped network:
+            AR_MSPD 0.211 with its proposals alone, 0.244 with the classical alone, 0.255 with both).
+        cnn_score_scale: in the plan a CNN proposal's score (a probability) counts this many times
+            a classical one's (mean colour evidence x sqrt area: 35-170 for the middle 90% on
+            synthetic LM-O), so that both kinds take turns (with both on real LM-O: 0.255 at 100,
+            0.225 at 1000, every CNN proposal first).
         max_iterations: LM-ICP iterations per refinement.
         screen_iterations: LM-ICP iterations of each hypothesis before the best are finished.
         finalists: hypotheses finished per refinement (the best screened ones).
@@ -130,6 +137,8 @@ class PipelineOptions:
     choice_shading_weight: float = 0.5
     max_refine: int = 8
     plan_fit_power: float = 2.0
+    classical_too: bool = False
+    cnn_score_scale: float = 100.0
     max_iterations: int = 15
     screen_iterations: int = 8
     finalists: int = 1
@@ -156,7 +165,8 @@ def find_objects(
     """Every library object found in ``image`` (H, W, 3) RGB uint8 seen by ``camera``, best first.
 
     ``models`` maps object ids to their models (those of the library; extra ones are ignored).
-    ``proposals`` replaces the classical proposals (e.g. CNN ones). ``pool`` (a
+    ``proposals`` replaces the classical proposals (e.g. CNN ones; joins them with
+    ``options.classical_too``). ``pool`` (a
     :class:`ProposalPool` of the same library and models) identifies and refines the proposals in
     its processes side by side; the results are the same as without it. Each :class:`Estimate` has
     the pose, ``score`` (0..1, see :class:`PipelineOptions`; the nearest-exemplar baseline gives the
@@ -186,10 +196,11 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
     if not lib_ids:
         raise FineposeError("none of the library's objects has a model")
     t0 = time.perf_counter()
-    if proposals is None:
-        proposals = propose_regions(image, camera, library, {o: models[o].diameter_mm for o in lib_ids}, obj_ids=lib_ids,
+    if proposals is None or opt.classical_too:
+        classical = propose_regions(image, camera, library, {o: models[o].diameter_mm for o in lib_ids}, obj_ids=lib_ids,
                                     per_object=opt.per_object, depth_range_mm=opt.depth_range_mm,
                                     threads=pool.processes if pool is not None else 1)
+        proposals = classical if proposals is None else [*proposals, *classical]
     plan = _plan(proposals, library, models, opt)
     if pool is not None and len(plan) > 1:
         per_proposal = pool.map(image, camera, plan, opt)
@@ -216,13 +227,14 @@ def _plan(proposals: Sequence[Proposal], library: Library, models, opt: Pipeline
     from finepose.coarse.identify import silhouette_fit
 
     def strength(p: Proposal) -> float:
+        score = p.score * (opt.cnn_score_scale if p.source == "cnn" else 1.0)
         if not opt.plan_fit_power:
-            return p.score
+            return score
         cands = [o for o in p.obj_ids if o in models]
         fit = silhouette_fit(library, p.mask, p.box, cands) if cands else 0.0
         # A poorer fit lowers the strength either side of 0.
         w = max(fit, 1e-3) ** opt.plan_fit_power
-        return p.score * w if p.score > 0 else p.score / w
+        return score * w if score > 0 else score / w
 
     plan: list[tuple[Proposal, int]] = []
     n = 0

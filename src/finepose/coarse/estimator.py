@@ -64,12 +64,13 @@ class NearestExemplarEstimator(Estimator):
         if self.processes < 1:
             raise FineposeError(f"option processes must be at least 1, got {processes}")
         self._pool = None
-        if proposals not in ("classical", "cnn"):
-            raise FineposeError(f"option proposals must be classical or cnn, got {proposals!r}")
+        if proposals not in ("classical", "cnn", "cnn+classical"):
+            raise FineposeError(f"option proposals must be classical, cnn or cnn+classical, got {proposals!r}")
+        self.pipeline_options.classical_too = proposals == "cnn+classical"
         self.proposals = proposals
         self.weights = weights
         self.segmenter = None
-        if proposals == "cnn":
+        if proposals != "classical":
             from finepose.cnn import CrfParams, Segmenter, shipped_weights
 
             # One torch thread per process (evaluation runs one worker per core), or as many as the
@@ -78,7 +79,7 @@ class NearestExemplarEstimator(Estimator):
                                        threads=self.processes)
             self.segmenter.check_objects(list(self.library.object_ids), "the library")
         elif weights is not None or crf:
-            raise FineposeError("options weights and crf are for proposals=cnn")
+            raise FineposeError("options weights and crf are for proposals=cnn or cnn+classical")
 
     def _proposals(self, image):
         """The CNN's proposals, or None for the classical ones."""
