@@ -333,7 +333,7 @@ def _cnn_proposer(proposals: str, weights: Optional[Path], crf: bool, device: st
     """None for the classical proposals, else the CNN's proposals of the library's objects."""
     if proposals == "classical":
         if weights is not None:
-            raise FineposeError("--weights is for --proposals cnn")
+            raise FineposeError("--weights is for --proposals cnn or cnn+classical")
         return None
     if proposals not in ("cnn", "cnn+classical"):
         raise FineposeError(f"--proposals must be classical, cnn or cnn+classical, got {proposals!r}")
