@@ -341,6 +341,14 @@ def test_estimate_with_cnn_proposals(tiny_bop, tmp_path, scene, duck_ape_library
     assert res.exit_code == 0, res.output
     rec = json.loads((tmp_path / "out" / "scene" / "poses.json").read_text())
     assert {e["obj_id"] for e in rec.get("objects", rec.get("estimates", []))} <= {1, 9}
+    # Both kinds of proposals together: the classical ones find the scene's duck and ape whatever
+    # the barely trained network proposes.
+    res = CliRunner().invoke(app, ["estimate", str(tmp_path / "scene.png"), "--library", str(lib), "--camera", str(tmp_path / "camera.json"),
+                                   "--out", str(tmp_path / "both"), "--models", str(lmo_root / "models"), "--proposals", "cnn+classical",
+                                   "--weights", str(w), "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    rec = json.loads((tmp_path / "both" / "scene" / "poses.json").read_text())
+    assert sorted(e["obj_id"] for e in rec.get("objects", rec.get("estimates", []))) == [1, 9]
     seg = Segmenter(w)
     with pytest.raises(FineposeError, match="none of the library"):
         seg.check_objects([12], "the library")
