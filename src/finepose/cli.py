@@ -330,13 +330,13 @@ def refine_cmd(
 
 # ---------------------------------------------------------------- estimate
 def _cnn_proposer(proposals: str, weights: Optional[Path], crf: bool, device: str, obj_ids, where: str):
-    """None for the classical proposals, else the CNN's proposals of the library's objects."""
-    if proposals == "classical":
+    """None for the classical proposals alone, else the CNN's proposals of the library's objects."""
+    from finepose.pipeline import proposal_sources
+
+    if not proposal_sources(proposals)[0]:
         if weights is not None:
             raise FineposeError("--weights is for --proposals cnn or cnn+classical")
         return None
-    if proposals not in ("cnn", "cnn+classical"):
-        raise FineposeError(f"--proposals must be classical, cnn or cnn+classical, got {proposals!r}")
     _need_torch()
     from finepose.cnn import Segmenter, shipped_weights
     from finepose.cnn.crf import CrfParams
@@ -368,7 +368,7 @@ def estimate_cmd(
     """Find the library's objects in images: identity, visible mask and 6-DoF pose of each."""
     from finepose.coarse.library import Library
     from finepose.data.io import read_camera
-    from finepose.pipeline import PipelineOptions, estimate_images, image_file_size, list_images
+    from finepose.pipeline import PipelineOptions, estimate_images, image_file_size, list_images, proposal_sources
 
     if workers < 1:
         raise FineposeError(f"--workers must be at least 1, got {workers}")
@@ -377,7 +377,7 @@ def estimate_cmd(
     lib = Library.load(library)
     ms = lib.load_models(models)
     opts = PipelineOptions(per_object=per_object, max_refine=max_refine, features=features, refine=not no_refine,
-                           min_score=min_score, classical_too=proposals == "cnn+classical")
+                           min_score=min_score, classical_too=proposal_sources(proposals)[1])
     proposer = _cnn_proposer(proposals, weights, crf, device, lib.object_ids, str(library))
     t = Table(title=f"finepose estimate: {len(files)} image(s), {len(ms)} objects in the library")
     for col in ("image", "object", "score", "t (mm)", "hidden", "time s"):

@@ -162,20 +162,17 @@ def run_demo(out_dir: str | Path, seed: int = 0, on_library: Callable[[int], Non
     instance masks, ``real_cnn.png`` and ``synthetic_cnn.png``); ``classical`` from colour
     superpixels and GrabCut; ``cnn+classical`` both. ``processes`` work on each image (see
     :class:`finepose.pipeline.ProposalPool`; 1: this process alone)."""
-    from finepose.pipeline import PipelineOptions, find_objects, proposal_pool
+    from finepose.pipeline import PipelineOptions, find_objects, proposal_pool, proposal_sources
     from finepose.render.overlay import draw_overlay
     from finepose.render.renderer import default_renderer
 
+    cnn, classical_too = proposal_sources(proposals)
     segmenter = None
-    if proposals in ("cnn", "cnn+classical"):
+    if cnn:
         from finepose.cnn import Segmenter, shipped_weights
 
         # Before the first render: torch's triton and Mesa's LLVM crash when Mesa loads first.
         segmenter = Segmenter(shipped_weights())
-    elif proposals != "classical":
-        from finepose.errors import FineposeError
-
-        raise FineposeError(f"--proposals must be classical, cnn or cnn+classical, got {proposals!r}")
     models = demo_models()
     t0 = time.perf_counter()
     library, cached = demo_library(models, on_library)
@@ -189,7 +186,7 @@ def run_demo(out_dir: str | Path, seed: int = 0, on_library: Callable[[int], Non
     syn_image, syn_cam, syn_truth = _synthetic_scene(models, seed)
     renderer = default_renderer()
     reports, images = [], {}
-    opts = PipelineOptions(classical_too=proposals == "cnn+classical")
+    opts = PipelineOptions(classical_too=classical_too)
     with proposal_pool(library, models, processes) as pool:
         for name, image, camera, truths in (("real", real, cam, real_truth), ("synthetic", syn_image, syn_cam, syn_truth)):
             if on_scene is not None:

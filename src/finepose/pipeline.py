@@ -152,6 +152,15 @@ class PipelineOptions:
     depth_range_mm: tuple[float, float] = (300.0, 2000.0)
 
 
+def proposal_sources(proposals: str, what: str = "--proposals") -> tuple[bool, bool]:
+    """(take the CNN's proposals, join the classical ones to them) for a choice of region proposals
+    ``classical``, ``cnn`` or ``cnn+classical`` (see ``PipelineOptions.classical_too``); any other
+    gives a one-line error naming ``what``."""
+    if proposals not in ("classical", "cnn", "cnn+classical"):
+        raise FineposeError(f"{what} must be classical, cnn or cnn+classical, got {proposals!r}")
+    return proposals != "classical", proposals == "cnn+classical"
+
+
 def find_objects(
     image: np.ndarray,
     camera: Camera,

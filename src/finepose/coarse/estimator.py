@@ -43,8 +43,9 @@ class NearestExemplarEstimator(Estimator):
                  proposals: str = "classical", weights: str | None = None, crf: bool = False, processes: int = 1, **kw):
         from dataclasses import fields
 
-        from finepose.pipeline import PipelineOptions
+        from finepose.pipeline import PipelineOptions, proposal_sources
 
+        cnn, classical_too = proposal_sources(proposals, "option proposals")
         names = {f.name: f for f in fields(PipelineOptions)}
         pipe = {k: kw.pop(k) for k in list(kw) if k in names}
         super().__init__(models, **kw)
@@ -59,18 +60,16 @@ class NearestExemplarEstimator(Estimator):
         pipe["refine"] = self.refines
         # Evaluation keeps every estimate (recall and AR count them all; precision is reported).
         pipe.setdefault("min_score", 0.0)
+        pipe["classical_too"] = classical_too
         self.pipeline_options = PipelineOptions(**pipe)
         self.processes = coerce_option("processes", processes, 1)
         if self.processes < 1:
             raise FineposeError(f"option processes must be at least 1, got {processes}")
         self._pool = None
-        if proposals not in ("classical", "cnn", "cnn+classical"):
-            raise FineposeError(f"option proposals must be classical, cnn or cnn+classical, got {proposals!r}")
-        self.pipeline_options.classical_too = proposals == "cnn+classical"
         self.proposals = proposals
         self.weights = weights
         self.segmenter = None
-        if proposals != "classical":
+        if cnn:
             from finepose.cnn import CrfParams, Segmenter, shipped_weights
 
             # One torch thread per process (evaluation runs one worker per core), or as many as the
