@@ -34,35 +34,63 @@ HOG_BLOCK = 2
 HOG_BINS = 9
 
 
+def _cell_histograms(g: np.ndarray, cr: int, cc: int) -> np.ndarray:
+    """Per-cell orientation histograms (n, cr, cc, HOG_BINS) of a stack of grey crops ``g``
+    (n, H, W) float64: central differences (0 on the border rows / columns), the magnitude added
+    whole to its unsigned orientation's bin (a leftward gradient is bin 0, as scikit-image has
+    it), summed in raster order (as ``np.bincount`` would)."""
+    n, H, W = g.shape
+    hist = np.zeros((n, cr, cc, HOG_BINS))
+    # Bin b of the unsigned orientation holds angles in [b, b + 1) x 180 / HOG_BINS deg; an angle
+    # is at or past a bin's start where its cosine is at or below the start's (no arctan needed).
+    edges = np.cos(np.arange(1, HOG_BINS) * (np.pi / HOG_BINS))
+    for k in range(n):
+        for r in range(cr * HOG_CELL):
+            for c in range(cc * HOG_CELL):
+                gr = g[k, r + 1, c] - g[k, r - 1, c] if 0 < r < H - 1 else 0.0
+                gc = g[k, r, c + 1] - g[k, r, c - 1] if 0 < c < W - 1 else 0.0
+                if gr < 0 or (gr == 0 and gc < 0):  # the opposite direction: the same orientation
+                    gr, gc = -gr, -gc
+                mag = np.sqrt(gr * gr + gc * gc)
+                b = 0
+                for e in edges:
+                    if gc <= mag * e:
+                        b += 1
+                hist[k, r // HOG_CELL, c // HOG_CELL, b] += mag
+    return hist
+
+
+def _compiled_cell_histograms():
+    from numba import njit
+
+    try:
+        return njit(cache=True, nogil=True)(_cell_histograms)
+    except RuntimeError:  # no writable place for numba's cache
+        return njit(nogil=True)(_cell_histograms)
+
+
+_CELL_HISTOGRAMS = None
+
+
 def hog_features(gray: np.ndarray) -> np.ndarray:
     """HOG of a grey crop (H, W) or of a stack of them (N, H, W): 8x8 cells, 2x2 blocks, 9
     unsigned orientation bins, L2-Hys, as float32 (D,) or (N, D).
 
     The same features as ``skimage.feature.hog(gray, 9, (8, 8), (2, 2), "L2-Hys")`` (central
     differences, hard binning of the magnitude by orientation mod 180 deg, whole cells only),
-    computed for a whole stack at once: the coarse search describes every roll of several crops
-    per region, and scikit-image's per-block Python loop took 0.8 ms a crop (here ~0.2 ms in a stack of 36)."""
+    computed for a whole stack at once by one compiled loop: the coarse search describes every
+    roll of 13 boxes per region (117 crops), which took scikit-image's per-block Python loop 0.8
+    ms a crop and NumPy's whole-stack arithmetic ~1 ms (here ~0.1 ms)."""
+    global _CELL_HISTOGRAMS
+    if _CELL_HISTOGRAMS is None:
+        _CELL_HISTOGRAMS = _compiled_cell_histograms()
     g = np.asarray(gray, dtype=np.float64)
     single = g.ndim == 2
     if single:
         g = g[None]
     n, H, W = g.shape
     cr, cc = H // HOG_CELL, W // HOG_CELL
-    g_row = np.zeros_like(g)
-    g_col = np.zeros_like(g)
-    g_row[:, 1:-1, :] = g[:, 2:, :] - g[:, :-2, :]
-    g_col[:, :, 1:-1] = g[:, :, 2:] - g[:, :, :-2]
-    g_row = g_row[:, : cr * HOG_CELL, : cc * HOG_CELL]
-    g_col = g_col[:, : cr * HOG_CELL, : cc * HOG_CELL]
-    magnitude = np.sqrt(g_row * g_row + g_col * g_col)
-    angle = np.arctan2(g_row, g_col)
-    angle[angle < 0] += np.pi
-    angle[angle >= np.pi] -= np.pi  # a leftward gradient (pi) is bin 0, as scikit-image has it
-    bins = np.minimum((angle * (HOG_BINS / np.pi)).astype(np.intp), HOG_BINS - 1)
-    cell = (np.arange(cr * HOG_CELL)[:, None] // HOG_CELL) * cc + np.arange(cc * HOG_CELL)[None, :] // HOG_CELL
-    index = (cell[None] + (np.arange(n) * (cr * cc))[:, None, None]) * HOG_BINS + bins
-    hist = np.bincount(index.ravel(), weights=magnitude.ravel(), minlength=n * cr * cc * HOG_BINS)
-    hist = hist.reshape(n, cr, cc, HOG_BINS) / (HOG_CELL * HOG_CELL)
+    hist = _CELL_HISTOGRAMS(np.ascontiguousarray(g), cr, cc) / (HOG_CELL * HOG_CELL)
     br, bc = cr - HOG_BLOCK + 1, cc - HOG_BLOCK + 1
     blocks = np.stack([hist[:, i:i + br, j:j + bc] for i in range(HOG_BLOCK) for j in range(HOG_BLOCK)], axis=3)
     blocks = blocks.reshape(n, br, bc, HOG_BLOCK * HOG_BLOCK * HOG_BINS)
