@@ -289,3 +289,73 @@ def test_silhouette_fit_tells_an_object_from_other_shapes(renderer, camera, lmo_
     for power, first in ((2.0, obj), (0.0, ring)):
         plan = _plan(props, small_library, models, PipelineOptions(plan_fit_power=power, max_refine=1))
         assert len(plan) == 1 and plan[0][0].mask is first
+
+
+def _table_scene(model, distance_mm=900.0, elevation_deg=40.0, xy_mm=(0.0, 0.0), k=0, turn_deg=30.0):
+    """(table plane, pose) of ``model`` resting in its k-th resting pose at ``xy_mm`` on a table
+    seen from ``elevation_deg`` at ``distance_mm``."""
+    from finepose.coarse.plane import SupportPlane
+    from finepose.geometry import Pose
+    from finepose.models.resting import resting_poses
+
+    world = viewpoint_to_pose(Viewpoint(20.0, elevation_deg, 0.0, distance_mm))  # world (table, +z up) -> camera
+    rest = Pose.from_matrix(resting_poses(model).transforms[k])
+    place = Pose.from_rotvec(np.array([0.0, 0.0, np.radians(turn_deg)]), [xy_mm[0], xy_mm[1], 0.0])
+    return SupportPlane.from_world(world.R, world.t), world @ place @ rest
+
+
+def test_plane_misfit_of_resting_floating_and_tilted_poses(box_model):
+    """A box resting on the table fits it (no depth misfit, no tilt); moved 20% farther along its
+    ray it misfits by log 1.2; turned 15 deg about a horizontal axis it tilts by 15 deg."""
+    from finepose.coarse.plane import plane_misfit, resting_shape
+    from finepose.geometry import Pose
+
+    plane, pose = _table_scene(box_model, xy_mm=(40.0, -30.0))
+    shape = resting_shape(box_model)
+    assert len(shape.ups) == 6  # a box rests on any of its faces
+    depth, tilt, scale = plane_misfit(plane, shape, pose.R[None], pose.t[None])
+    assert depth[0] < 1e-9 and tilt[0] < 1e-6 and scale[0] == pytest.approx(1.0)
+    depth, tilt, scale = plane_misfit(plane, shape, pose.R[None], 1.2 * pose.t[None])
+    assert depth[0] == pytest.approx(np.log(1.2)) and scale[0] == pytest.approx(1 / 1.2)
+    # Tilted about the table's own horizontal axis through the box: the up direction moves 15 deg.
+    axis = np.cross(plane.normal, pose.t)
+    turned = Pose.from_rotvec(np.radians(15.0) * axis / np.linalg.norm(axis), [0.0, 0.0, 0.0]) @ Pose(pose.R, np.zeros(3))
+    _, tilt, _ = plane_misfit(plane, shape, turned.R[None], pose.t[None])
+    assert tilt[0] == pytest.approx(15.0, abs=1e-6)
+
+
+def test_table_plane_from_world_and_json_and_bad_ones():
+    from finepose.coarse.plane import SupportPlane
+
+    world = viewpoint_to_pose(Viewpoint(0.0, 30.0, 0.0, 800.0))
+    plane = SupportPlane.from_world(world.R, world.t)
+    # The camera sits 800 mm from the world origin at 30 deg elevation: 400 mm above the table.
+    assert plane.offset_mm == pytest.approx(-400.0)
+    again = SupportPlane.from_dict({"cam_R_w2c": world.R.reshape(-1).tolist(), "cam_t_w2c": world.t.tolist()})
+    assert np.allclose(again.normal, plane.normal) and again.offset_mm == pytest.approx(plane.offset_mm)
+    scaled = SupportPlane.from_dict({"normal": (3 * plane.normal).tolist(), "offset_mm": plane.offset_mm})
+    assert np.linalg.norm(scaled.normal) == pytest.approx(1.0)
+    with pytest.raises(FineposeError, match="t.json: a table plane needs"):
+        SupportPlane.from_dict({"up": [0, 0, 1]}, "t.json")
+    with pytest.raises(FineposeError, match="t.json: the camera must be above"):
+        SupportPlane.from_dict({"normal": [0, -1, 0], "offset_mm": 300.0}, "t.json")
+    with pytest.raises(FineposeError, match="normal must be 3 finite numbers"):
+        SupportPlane.from_dict({"normal": [0, 0], "offset_mm": -300.0})
+    with pytest.raises(FineposeError, match="not a table plane"):
+        SupportPlane.from_dict({"normal": [0, -1, 0]})
+
+
+def test_rest_on_sets_a_tilted_floating_pose_down_on_the_table(box_model):
+    """A resting box turned 8 deg off its resting pose about a horizontal axis and moved 10% farther
+    along its ray is set back down exactly where it rested."""
+    from finepose.coarse.plane import plane_misfit, resting_shape, rest_on
+    from finepose.geometry import Pose
+
+    plane, pose = _table_scene(box_model, xy_mm=(-60.0, 20.0), k=1, turn_deg=70.0)
+    axis = np.cross(plane.normal, pose.t)
+    tilt = Pose.from_rotvec(np.radians(8.0) * axis / np.linalg.norm(axis), [0.0, 0.0, 0.0])
+    off = Pose(tilt.R @ pose.R, 1.1 * pose.t)
+    shape = resting_shape(box_model)
+    assert plane_misfit(plane, shape, off.R[None], off.t[None])[1][0] == pytest.approx(8.0, abs=1e-6)
+    back = rest_on(plane, shape, off)
+    assert np.allclose(back.R, pose.R, atol=1e-9) and np.allclose(back.t, pose.t, atol=1e-6)

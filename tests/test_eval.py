@@ -207,3 +207,37 @@ def test_fine_estimator_is_deterministic_across_workers(lmo_dataset):
     serial = run_eval(cfg)
     parallel = run_eval(cfg, workers=2)
     assert _without_time(serial.rows) == _without_time(parallel.rows)
+
+
+@register_estimator
+class _TableEstimator(Estimator):
+    """Test-only: keeps the table planes the full tier gives it, finds nothing."""
+
+    name = "_table"
+    tiers = ("full",)
+    takes_table = True
+    seen: list = []
+
+    def estimate_image(self, image, camera, table=None):
+        _TableEstimator.seen.append(table)
+        return []
+
+
+def test_oracle_table_is_the_plane_the_synthetic_objects_rest_on(tmp_path, lmo_models, renderer, lmo_dataset):
+    from finepose.coarse.plane import plane_misfit, resting_shape
+    from finepose.data.bop import BopDataset
+    from finepose.data.synth import SynthConfig, generate
+
+    models = {k: lmo_models[k] for k in (1, 9)}
+    root = generate(models, tmp_path / "syn", SynthConfig(scenes=1, images_per_scene=2, objects=(2, 2)), renderer)
+    _TableEstimator.seen.clear()
+    run_eval(EvalConfig(dataset=str(root), estimator="_table", tier="full", oracle_table=True))
+    assert len(_TableEstimator.seen) == 2
+    for table, im in zip(_TableEstimator.seen, BopDataset(root).images()):
+        for g in im.gt:
+            depth, tilt, _ = plane_misfit(table, resting_shape(models[g.obj_id]), g.pose.R[None], g.pose.t[None])
+            assert depth[0] < 1e-3 and tilt[0] < 0.1
+    with pytest.raises(FineposeError, match="--oracle-table is for the full tier"):
+        run_eval(EvalConfig(dataset=str(root), estimator="init", oracle_table=True))
+    with pytest.raises(FineposeError, match="--oracle-table needs cam_R_w2c"):
+        run_eval(EvalConfig(dataset=str(lmo_dataset.root), estimator="_table", tier="full", oracle_table=True))

@@ -214,6 +214,14 @@ def test_estimate_bad_input(tmp_path, scene, duck_ape_library, lmo_root):
     (tmp_path / "bad.png").write_bytes(b"not an image")
     r = subprocess.run(base + [str(tmp_path / "bad.png"), "--camera", str(tmp_path / "camera.json")], capture_output=True, text=True)
     assert r.returncode == 2 and "bad.png" in r.stderr and "Traceback" not in r.stderr
+    # A table plane: given as JSON it is read (and used); a plane below which the camera sits is an error.
+    (tmp_path / "table.json").write_text(json.dumps({"normal": [0.0, -0.8, -0.6], "offset_mm": -400.0}))
+    with_table = base + [str(tmp_path / "grey.png"), "--camera", str(tmp_path / "camera.json"), "--workers", "1", "--table"]
+    r = subprocess.run(with_table + [str(tmp_path / "table.json")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    (tmp_path / "under.json").write_text(json.dumps({"normal": [0.0, -0.8, -0.6], "offset_mm": 400.0}))
+    r = subprocess.run(with_table + [str(tmp_path / "under.json")], capture_output=True, text=True)
+    assert r.returncode == 2 and "under.json: the camera must be above" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_find_objects_on_given_mask_proposals(scene, duck_ape_library, lmo_models, renderer):
@@ -249,3 +257,36 @@ def test_given_proposals_joined_by_the_classical_ones(scene, duck_ape_library, l
     for e in both:
         sym = lmo_models[e.obj_id].symmetry_transforms()[0]
         assert M.symmetric_rotation_error_deg(e.pose.R, truths[e.obj_id].R, sym) < 5.0
+
+
+def test_a_known_table_tells_a_box_from_its_double(box_model, renderer):
+    """Two boxes of one shape, one twice the other's size, resting on a table: each region shows a
+    box that either could be (the big one twice as far away). With the table known only the right
+    one rests on it at the depth its region's box implies, and each is found as itself (without
+    it, measured: the big one taken for the small one at 40% of its depth)."""
+    import trimesh
+    from conftest import model_from_trimesh
+    from test_coarse import _table_scene
+
+    from finepose.coarse import build_library
+    from finepose.geometry import Camera
+    from finepose.pipeline import PipelineOptions
+    from finepose.propose import Proposal
+
+    big_mesh = trimesh.creation.box(extents=(200.0, 120.0, 80.0))
+    big_mesh.unmerge_vertices()
+    small, big = box_model, model_from_trimesh(big_mesh, obj_id=2, name="big box")
+    models = {1: small, 2: big}
+    lib = build_library(models, renderer, views="ico2")
+    cam = Camera.from_intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480)
+    table, small_pose = _table_scene(small, distance_mm=700.0, xy_mm=(-150.0, 60.0), k=0, turn_deg=25.0)
+    _, big_pose = _table_scene(big, distance_mm=700.0, xy_mm=(160.0, -40.0), k=0, turn_deg=-35.0)
+    truths = {1: small_pose, 2: big_pose}
+    res = renderer.render(cam, [(small, small_pose), (big, big_pose)], rgb=True, ambient=0.45)
+    image = np.where((res.mask > 0)[..., None], res.rgb, noise_background(3))
+    props = [Proposal(res.mask == i + 1, mask_box(res.mask == i + 1), 0.9, [(1, 0.9), (2, 0.9)], source="cnn") for i in range(2)]
+    found = find_objects(image, cam, lib, models, PipelineOptions(), proposals=props, renderer=renderer, table=table)
+    assert sorted(e.obj_id for e in found) == [1, 2]
+    for e in found:
+        assert np.linalg.norm(e.pose.t - truths[e.obj_id].t) < 0.03 * truths[e.obj_id].t[2]
+        assert e.extra["table_tilt_deg"] < 3.0 and e.extra["table_depth_misfit"] < 0.03

@@ -364,14 +364,22 @@ def estimate_cmd(
     crf: bool = typer.Option(False, "--crf", help="Dense CRF on the CNN's masks."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda, for the CNN."),
     workers: int = typer.Option(2, "--workers", help="Processes working on each image (1: this process alone)."),
+    table: Optional[Path] = typer.Option(None, "--table", help="The plane the objects rest on, where known: JSON with normal and offset_mm (camera frame, mm, normal up) or cam_R_w2c and cam_t_w2c (the world's z = 0 plane, +z up)."),
 ) -> None:
     """Find the library's objects in images: identity, visible mask and 6-DoF pose of each."""
     from finepose.coarse.library import Library
-    from finepose.data.io import read_camera
+    from finepose.coarse.plane import SupportPlane
+    from finepose.data.io import read_camera, read_json
     from finepose.pipeline import PipelineOptions, estimate_images, image_file_size, list_images, proposal_sources
 
     if workers < 1:
         raise FineposeError(f"--workers must be at least 1, got {workers}")
+    plane = None
+    if table is not None:
+        d = read_json(table, "table plane JSON")
+        if not isinstance(d, dict):
+            raise FineposeError(f"{table}: a table plane JSON is an object with normal and offset_mm, or cam_R_w2c and cam_t_w2c")
+        plane = SupportPlane.from_dict(d, str(table))
     files = list_images(images)
     cam = read_camera(camera, image_id=image_id, default_size=image_file_size(files[0]))
     lib = Library.load(library)
@@ -393,7 +401,7 @@ def estimate_cmd(
                           ", ".join(f"{v:.0f}" for v in e.pose.t), f"{e.extra.get('hidden_fraction', 0):.0%}", f"{res.time_s:.2f}")
             prog.advance(task)
 
-        estimate_images(files, cam, lib, ms, out, opts, on_image=shown, proposer=proposer, processes=workers)
+        estimate_images(files, cam, lib, ms, out, opts, on_image=shown, proposer=proposer, processes=workers, table=plane)
     out_console.print(t)
     out_console.print(f"wrote {out}/<image>/poses.json and overlay.png for {len(files)} image(s), and {out}/results.csv")
 
@@ -483,6 +491,7 @@ def eval_cmd(
     init_depth_frac: float = typer.Option(0.05, "--init-depth-frac", help="refine tier: depth shift, x z."),
     init_joint_deg: float = typer.Option(20.0, "--init-joint-deg", help="refine tier, articulated objects: offset of every revolute joint, deg (prismatic joints: 20% of their range)."),
     oracle_mask: bool = typer.Option(False, "--oracle-mask", help="Also give the estimator the true visible mask."),
+    oracle_table: bool = typer.Option(False, "--oracle-table", help="full tier: also give the estimator the table plane (the world's z = 0 of scene_camera.json's cam_R_w2c / cam_t_w2c, as finepose synth writes)."),
     workers: int = typer.Option(1, "--workers", help="Local Dask worker processes (1: run in this process); the full tier of pipeline and nearest-exemplar puts them on each image in turn instead."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Address of a running Dask scheduler (instead of --workers)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the initial-pose perturbations."),
@@ -500,7 +509,7 @@ def eval_cmd(
         dataset=str(dataset), estimator=estimator, tier=tier, split=split, targets=str(targets) if targets else None,
         limit=limit, init_rot_deg=init_rot_deg, init_trans_frac=init_trans_frac, init_depth_frac=init_depth_frac,
         init_joint_deg=init_joint_deg,
-        oracle_mask=oracle_mask, seed=seed, options=_parse_options(option),
+        oracle_mask=oracle_mask, oracle_table=oracle_table, seed=seed, options=_parse_options(option),
     )
     n_jobs = len(select_jobs(BopDataset(dataset, split), cfg.targets, limit)[0])
     with _progress() as prog:

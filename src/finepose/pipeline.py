@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Callable, Iterator, Mapping, Sequence
 import numpy as np
 
 from finepose.coarse.library import Library
+from finepose.coarse.plane import SupportPlane
 from finepose.errors import FineposeError
 from finepose.estimate import Estimate
 from finepose.geometry.camera import Camera
@@ -100,6 +101,23 @@ class PipelineOptions:
             a classical one's (mean colour evidence x sqrt area: 35-170 for the middle 90% on
             synthetic LM-O), so that both kinds take turns (with both on real LM-O: 0.255 at 100,
             0.225 at 1000, every CNN proposal first).
+        table_pool: with a known table (``find_objects(table=)``), coarse hypotheses per
+            candidate object for the table to re-rank.
+        table_depth_weight, table_tilt_weight: the weights of a hypothesis's distance from
+            resting on the table in its score (:func:`~finepose.coarse.plane.plane_penalty`;
+            chosen with the true visible masks on 20 synthetic YCB images: the right object first
+            for 0.47 without the table, 0.85 with 20 / 0.1, 0.84 / 0.83 with 10 / 0.1 and 20 / 0;
+            full tier, first 30 images: AR_MSPD 0.342 with 20, 0.343 with 10 but identification
+            0.478 -> 0.449).
+        table_score_depth_weight, table_score_tilt_weight: likewise for a refined estimate's
+            detection score: it is multiplied by exp(-(these x its depth misfit and tilt, deg, on
+            the table)) (synthetic full tier, detections scoring 0.5 or more: precision / recall
+            YCB 0.614 / 0.405 -> 0.858 / 0.352, LM-O 0.864 / 0.666 -> 0.991 / 0.635; 4 and 0.02:
+            1.000 / 0.291 and 1.000 / 0.569).
+        table_rest_deg: a refined estimate tilted less than this from one of its object's resting
+            poses is set down on the table in that pose (:func:`~finepose.coarse.plane.rest_on`:
+            turned by its tilt, moved along its ray to touch the table): the outline fixes the
+            image position and the view well, the depth and the tilt less well.
         max_iterations: LM-ICP iterations per refinement.
         screen_iterations: LM-ICP iterations of each hypothesis before the best are finished.
         finalists: hypotheses finished per refinement (the best screened ones).
@@ -139,6 +157,12 @@ class PipelineOptions:
     plan_fit_power: float = 2.0
     classical_too: bool = False
     cnn_score_scale: float = 100.0
+    table_pool: int = 12
+    table_depth_weight: float = 20.0
+    table_tilt_weight: float = 0.1
+    table_score_depth_weight: float = 1.0
+    table_score_tilt_weight: float = 0.005
+    table_rest_deg: float = 20.0
     max_iterations: int = 15
     screen_iterations: int = 8
     finalists: int = 1
@@ -170,6 +194,7 @@ def find_objects(
     proposals: Sequence[Proposal] | None = None,
     renderer: Renderer | None = None,
     pool: "ProposalPool | None" = None,
+    table: SupportPlane | None = None,
 ) -> list[Estimate]:
     """Every library object found in ``image`` (H, W, 3) RGB uint8 seen by ``camera``, best first.
 
@@ -177,7 +202,10 @@ def find_objects(
     ``proposals`` replaces the classical proposals (e.g. CNN ones; joins them with
     ``options.classical_too``). ``pool`` (a
     :class:`ProposalPool` of the same library and models) identifies and refines the proposals in
-    its processes side by side; the results are the same as without it. Each :class:`Estimate` has
+    its processes side by side; the results are the same as without it. ``table``: the plane the
+    objects rest on, where it is known (a :class:`~finepose.coarse.plane.SupportPlane`, camera
+    frame): each coarse hypothesis loses score by how far it is from resting on it in one of its
+    object's resting poses (see ``PipelineOptions.table_depth_weight``). Each :class:`Estimate` has
     the pose, ``score`` (0..1, see :class:`PipelineOptions`; the nearest-exemplar baseline gives the
     proposal's score instead), ``box`` (the projected model's visible box), ``coarse_pose``, and
     in ``extra``: ``mask`` (H, W bool, the pixels where this object is in front),
@@ -191,10 +219,10 @@ def find_objects(
     # The work is many small matrices: one BLAS/OpenMP thread is faster than many (measured: the
     # image's background GMM fits in 0.13 s instead of 1.75 s).
     with threadpool_limits(1):
-        return _find_objects(image, camera, library, models, opt, proposals, renderer, pool)
+        return _find_objects(image, camera, library, models, opt, proposals, renderer, pool, table)
 
 
-def _find_objects(image, camera, library, models, opt: PipelineOptions, proposals, renderer, pool) -> list[Estimate]:
+def _find_objects(image, camera, library, models, opt: PipelineOptions, proposals, renderer, pool, table) -> list[Estimate]:
     from finepose.propose.classical import propose_regions
 
     camera.check_image(image, "image")
@@ -212,9 +240,9 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
         proposals = classical if proposals is None else [*proposals, *classical]
     plan = _plan(proposals, library, models, opt)
     if pool is not None and len(plan) > 1:
-        per_proposal = pool.map(image, camera, plan, opt)
+        per_proposal = pool.map(image, camera, plan, opt, table)
     else:
-        per_proposal = [_estimate_proposal(p, n, image, camera, library, models, opt, renderer) for p, n in plan]
+        per_proposal = [_estimate_proposal(p, n, image, camera, library, models, opt, renderer, table) for p, n in plan]
     found = [e for ests in per_proposal for e in ests]
     # Each estimate's rigid mesh (an articulated object's posed at its joint values).
     meshes = [rigid_model(models[e.obj_id], e.extra.get("joints")) for e in found]
@@ -257,23 +285,62 @@ def _plan(proposals: Sequence[Proposal], library: Library, models, opt: Pipeline
     return plan
 
 
+def proposal_hypotheses(p: Proposal, image: np.ndarray, camera: Camera, library: Library,
+                        models: Mapping[int, ObjectModel], opt: PipelineOptions, table: SupportPlane | None = None) -> list:
+    """The coarse hypotheses of proposal ``p``'s candidate objects (those with models), best first:
+    ``max(opt.top_k, opt.prescreen)`` x the number of candidates, ``opt.table_pool`` x that number
+    with a known table (``table``)."""
+    from finepose.coarse.identify import coarse_hypotheses
+
+    cands = [o for o in p.obj_ids if o in models]
+    per = max(opt.top_k, opt.prescreen, opt.table_pool if table is not None else 0)
+    return coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=per * len(cands), mask=p.mask,
+                             box_search=opt.box_search, colour_layout_weight=opt.colour_layout_weight)
+
+
+def _resting_shapes(models: Mapping[int, ObjectModel]) -> dict:
+    """The :class:`~finepose.coarse.plane.RestingShape` of every rigid model (articulated ones have none)."""
+    from finepose.coarse.plane import resting_shape
+    from finepose.models.articulated import ArticulatedModel
+
+    return {o: resting_shape(m) for o, m in models.items() if not isinstance(m, ArticulatedModel)}
+
+
+def on_table(hyps: Sequence, table: SupportPlane, models: Mapping[int, ObjectModel], opt: PipelineOptions) -> list:
+    """Coarse hypotheses ``hyps`` with their scores less their
+    :func:`~finepose.coarse.plane.plane_penalty` on ``table``, best first (ties in their order)."""
+    from dataclasses import replace
+
+    from finepose.coarse.plane import plane_misfit
+
+    shapes = _resting_shapes({h.obj_id: models[h.obj_id] for h in hyps})
+    score = np.array([h.score for h in hyps], np.float64)
+    for o, shape in shapes.items():
+        i = [k for k, h in enumerate(hyps) if h.obj_id == o]
+        depth, tilt, _ = plane_misfit(table, shape, np.stack([hyps[k].pose.R for k in i]), np.stack([hyps[k].pose.t for k in i]))
+        score[i] -= opt.table_depth_weight * depth + opt.table_tilt_weight * tilt
+    return [replace(hyps[k], score=float(score[k])) for k in np.argsort(-score, kind="stable")]
+
+
 def rank_candidates(p: Proposal, image: np.ndarray, camera: Camera, library: Library, models: Mapping[int, ObjectModel],
                     opt: PipelineOptions, renderer: Renderer | None = None,
-                    edges: EdgeMap | None = None) -> tuple[list[int], list]:
+                    edges: EdgeMap | None = None, table: SupportPlane | None = None) -> tuple[list[int], list]:
     """A proposal's candidate objects (those with models) best first, and the coarse hypotheses
-    (best first, ``max(opt.top_k, opt.prescreen)`` x the number of candidates). The candidates
+    (best first, :func:`proposal_hypotheses`; with a known ``table`` their scores less their
+    distance from resting on it, see :func:`on_table`). The candidates
     are those among the best ``opt.top_k`` x (number of candidates) hypotheses, ranked by their
     best hypothesis's score plus ``opt.colour_weight`` x their score in the proposal and, with two
     or more, ``opt.choice_gradient_weight`` x the gradient agreement and
     ``opt.choice_shading_weight`` x the shading correlation of the model rendered at that
     hypothesis (both z-scored over the candidates; one colour render each; ``edges``: the
     image's :func:`_region_edges` around the proposal, if already made)."""
-    from finepose.coarse.identify import Hypothesis, coarse_hypotheses, zscore
+    from finepose.coarse.identify import Hypothesis, zscore
     from finepose.fine.refine import appearance_agreement
 
     cands = [o for o in p.obj_ids if o in models]
-    hyps = coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=max(opt.top_k, opt.prescreen) * len(cands),
-                             mask=p.mask, box_search=opt.box_search, colour_layout_weight=opt.colour_layout_weight)
+    hyps = proposal_hypotheses(p, image, camera, library, models, opt, table)
+    if table is not None:
+        hyps = on_table(hyps, table, models, opt)
     best: dict[int, Hypothesis] = {}
     for h in hyps[: opt.top_k * len(cands)]:  # the ranking's filter, whatever the prescreen's pool
         best.setdefault(h.obj_id, h)  # best first
@@ -340,7 +407,7 @@ def prescreen_hypotheses(hyps: Sequence, image: np.ndarray, camera: Camera, mode
 
 
 def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, models, opt: PipelineOptions,
-                       renderer) -> list[Estimate]:
+                       renderer, table: SupportPlane | None = None) -> list[Estimate]:
     """One proposal's estimates: its candidate objects ranked by :func:`rank_candidates` (best
     coarse hypothesis, colour evidence and, with several, the rendered model's agreement with the
     image), the best ``n_objects`` refined from ``top_k`` starts (see ``prescreen``). Only
@@ -351,7 +418,7 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
 
     # The edges around the proposal serve the candidates' ranking and the prescreen alike.
     edges = _region_edges(image, p.box) if opt.refine else None
-    ranked, hyps = rank_candidates(p, image, camera, library, models, opt, renderer, edges)
+    ranked, hyps = rank_candidates(p, image, camera, library, models, opt, renderer, edges, table)
     out: list[Estimate] = []
     for o in ranked[:n_objects]:
         mine = [h for h in hyps if h.obj_id == o]
@@ -389,6 +456,15 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
             shade = shading_agreement(renderer, camera, m, est.pose, image)
         est.extra.update(fit_score=est.score, shading=shade, proposal_score=p.score, exemplar=won.exemplar, roll_deg=won.roll_deg)
         est.score = 0.5 * (est.score + max(shade, 0.0))
+        shapes = _resting_shapes({o: models[o]}) if table is not None else {}
+        if o in shapes:
+            from finepose.coarse.plane import plane_misfit, rest_on
+
+            depth, tilt, _ = plane_misfit(table, shapes[o], est.pose.R[None], est.pose.t[None])
+            est.extra.update(table_depth_misfit=float(depth[0]), table_tilt_deg=float(tilt[0]))
+            est.score *= float(np.exp(-opt.table_score_depth_weight * depth[0] - opt.table_score_tilt_weight * tilt[0]))
+            if tilt[0] < opt.table_rest_deg:
+                est.pose = rest_on(table, shapes[o], est.pose)
         out.append(est)
     return out
 
@@ -417,6 +493,7 @@ class ProposalPool:
         for m in models.values():
             if isinstance(m, ObjectModel):
                 m.proxy()  # simplified once here, not in every process
+        _resting_shapes(models)  # likewise (cached on the models)
         # Spawned, not forked: a forked child would inherit this process's GL context.
         self._pool = ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"), initializer=_pool_init,
                                          initargs=(library, dict(models)))
@@ -424,12 +501,13 @@ class ProposalPool:
         self.library, self.models = library, models
 
     def map(self, image: np.ndarray, camera: Camera, plan: Sequence[tuple[Proposal, int]],
-            opt: PipelineOptions) -> list[list[Estimate]]:
-        """:func:`_estimate_proposal` of every (proposal, objects) pair of ``plan``, in its order."""
+            opt: PipelineOptions, table: SupportPlane | None = None) -> list[list[Estimate]]:
+        """:func:`_estimate_proposal` of every (proposal, objects) pair of ``plan``, in its order
+        (``table``: the known table or None)."""
         from concurrent.futures.process import BrokenProcessPool
 
         try:
-            return list(self._pool.map(_pool_task, [(image, camera, p, n, opt) for p, n in plan]))
+            return list(self._pool.map(_pool_task, [(image, camera, p, n, opt, table) for p, n in plan]))
         except BrokenProcessPool:
             raise FineposeError("a proposal process died (out of memory, or no OpenGL context in it?); "
                                 "run with one process to see why") from None
@@ -468,9 +546,9 @@ def _pool_init(library: Library, models: dict) -> None:
 
 
 def _pool_task(args) -> list[Estimate]:
-    image, camera, p, n, opt = args
+    image, camera, p, n, opt, table = args
     st = _POOL_STATE
-    return _estimate_proposal(p, n, image, camera, st["library"], st["models"], opt, st["renderer"])
+    return _estimate_proposal(p, n, image, camera, st["library"], st["models"], opt, st["renderer"], table)
 
 
 def _forget_posed(renderer: Renderer, meshes: Sequence[ObjectModel], models: Mapping[int, ObjectModel]) -> None:
@@ -575,10 +653,12 @@ def estimate_images(
     on_image: Callable[[ImageResult], None] | None = None,
     proposer: Callable[[np.ndarray], Sequence[Proposal]] | None = None,
     processes: int = 1,
+    table: SupportPlane | None = None,
 ) -> list[ImageResult]:
     """:func:`find_objects` on every image file (with ``proposer(image)``'s region proposals
     instead of the classical ones when given, e.g. :meth:`finepose.cnn.Segmenter.proposals`), each
-    image with ``processes`` processes (a :class:`ProposalPool` when more than one); per image
+    image with ``processes`` processes (a :class:`ProposalPool` when more than one), on a known
+    ``table`` if given (see :func:`find_objects`); per image
     ``OUT/<stem>/poses.json`` and ``overlay.png``, and ``OUT/results.csv`` (BOP format,
     ``scene_id`` 0, ``im_id`` the image's index) for all. Every file is written atomically; an
     unreadable image or one of the wrong size stops the run before any work on it, with the file
@@ -587,10 +667,10 @@ def estimate_images(
     for path in images:  # every image readable and of the camera's size before any work
         _check_image_file(path, camera)
     with proposal_pool(library, models, processes) as pool:
-        return _estimate_images(images, camera, library, models, out, options, on_image, proposer, default_renderer(), pool)
+        return _estimate_images(images, camera, library, models, out, options, on_image, proposer, default_renderer(), pool, table)
 
 
-def _estimate_images(images, camera, library, models, out, options, on_image, proposer, renderer, pool) -> list[ImageResult]:
+def _estimate_images(images, camera, library, models, out, options, on_image, proposer, renderer, pool, table) -> list[ImageResult]:
     from finepose.data.bop import BopResult, write_results_csv
     from finepose.data.io import read_image, write_image, write_json
     from finepose.data.poses import estimates_record
@@ -603,7 +683,7 @@ def _estimate_images(images, camera, library, models, out, options, on_image, pr
         image = read_image(path, camera)
         t0 = time.perf_counter()
         props = proposer(image) if proposer is not None else None
-        ests = find_objects(image, camera, library, models, options, proposals=props, renderer=renderer, pool=pool)
+        ests = find_objects(image, camera, library, models, options, proposals=props, renderer=renderer, pool=pool, table=table)
         dt = time.perf_counter() - t0
         stem = path.stem
         stems[stem] = stems.get(stem, 0) + 1

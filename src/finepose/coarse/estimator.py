@@ -84,7 +84,7 @@ class NearestExemplarEstimator(Estimator):
         """The CNN's proposals, or None for the classical ones."""
         return None if self.segmenter is None else self.segmenter.proposals(image, list(self.library.object_ids))
 
-    def estimate_image(self, image, camera) -> list[Estimate]:
+    def estimate_image(self, image, camera, table=None) -> list[Estimate]:
         from finepose.pipeline import find_objects
 
         if self.processes > 1 and self._pool is None:
@@ -92,7 +92,7 @@ class NearestExemplarEstimator(Estimator):
 
             self._pool = ProposalPool(self.library, self.models, self.processes)
         return find_objects(image, camera, self.library, self.models, self.pipeline_options, proposals=self._proposals(image),
-                            pool=self._pool)
+                            pool=self._pool, table=table)
 
     def estimate_target(self, image, camera, target: TargetInput) -> Estimate:
         from finepose.coarse.identify import coarse_hypotheses, segment_in_box
@@ -127,6 +127,7 @@ class PipelineEstimator(NearestExemplarEstimator):
     name = "pipeline"
     tiers = ("box", "full")
     refines = True
+    takes_table = True
 
     def __init__(self, models, library: str | None = None, views: str = "thesis", top_k: int | None = None, features: str = "none",
                  silhouette_weight: float = 0.0, **kw):

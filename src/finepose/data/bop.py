@@ -46,6 +46,7 @@ class BopImage:
     depth_scale: float
     gt: list[GtInstance]
     scene_dir: Path
+    world_pose: Pose | None = None  # world -> camera (``cam_R_w2c``, ``cam_t_w2c``), where given
 
     def rgb_path(self) -> Path:
         for sub in ("rgb", "gray"):
@@ -159,7 +160,8 @@ class BopDataset:
                     info=info[gt_id] if gt_id < len(info) else {}, extra=extra,
                 )
             )
-        return BopImage(scene_id, im_id, camera, float(c.get("depth_scale", 1.0)), gt, self.scene_dir(scene_id))
+        world = Pose(c["cam_R_w2c"], c["cam_t_w2c"], name=f"scene {scene_id} image {im_id} cam_R_w2c") if "cam_R_w2c" in c and "cam_t_w2c" in c else None
+        return BopImage(scene_id, im_id, camera, float(c.get("depth_scale", 1.0)), gt, self.scene_dir(scene_id), world)
 
     def targets(self, path: str | Path | None = None) -> list[dict[str, int]] | None:
         """BOP'19 targets (``test_targets_bop19.json`` in the root, or ``path``), or None if absent."""

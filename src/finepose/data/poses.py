@@ -4,7 +4,8 @@ One object per detection: object id and name, ``R`` (9, row-major) and ``t`` (3,
 to camera, ``score`` (0..1), ``box`` ``[x, y, w, h]`` (px) of the visible part, ``mask`` as COCO
 RLE (``{"size": [H, W], "counts": str}``, decodable with ``pycocotools.mask.decode``),
 ``hidden_fraction`` and the depth order (``behind`` / ``in_front_of``: indices into the list);
-articulated objects also ``joints`` (joint name -> value, rad or mm).
+articulated objects also ``joints`` (joint name -> value, rad or mm); found on a known table
+(``--table``) ``table_depth_misfit`` and ``table_tilt_deg`` (how far from resting on it).
 """
 
 from __future__ import annotations
@@ -56,6 +57,9 @@ def estimates_record(image: str, camera: Camera, estimates: Sequence[Estimate], 
         })
         if "joints" in e.extra:  # articulated objects: joint values, rad / mm
             objs[-1]["joints"] = {k: float(v) for k, v in e.extra["joints"].items()}
+        for k in ("table_depth_misfit", "table_tilt_deg"):  # found on a known table
+            if k in e.extra:
+                objs[-1][k] = float(e.extra[k])
     return {"format": POSES_FORMAT, "version": 1, "image": image, "width": camera.width, "height": camera.height,
             "K": camera.K.reshape(-1).tolist(), "time_s": time_s, "objects": objs}
 

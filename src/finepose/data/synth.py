@@ -13,7 +13,7 @@ World frame: the table is the plane z = 0, +z up (the viewpoint convention's "up
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Mapping
 
@@ -28,6 +28,7 @@ from finepose.geometry.pose import Pose
 from finepose.geometry.viewpoint import viewpoint_rotation
 from finepose.models.loading import save_bop_models
 from finepose.models.object_model import ObjectModel
+from finepose.models.resting import RestingPoses, resting_poses
 from finepose.render.renderer import Renderer
 
 DEPTH_SCALE = 0.1  # depth PNG units: 0.1 mm (values up to 6.5 m)
@@ -76,46 +77,6 @@ class _Placed:
     annotated: bool
     obj_id: int = 0
     joints: dict | None = None  # articulated objects: the joint values it was posed at
-
-
-@dataclass
-class _StableSet:
-    transforms: np.ndarray  # (n, 4, 4) model -> resting frame (lowest point on z = 0)
-    probs: np.ndarray
-    footprints: list[np.ndarray] = field(default_factory=list)  # per pose: (k, 2) hull of xy, mm
-
-
-def stable_poses(model: ObjectModel, max_poses: int = 6, upright: bool = False) -> _StableSet:
-    """The model's most probable resting poses on a plane (trimesh), with their footprints; with
-    ``upright`` the one pose standing on the model's own z axis (as LM-O's objects stand)."""
-    import trimesh
-    from scipy.spatial import ConvexHull
-
-    if upright:
-        T, p = np.eye(4)[None], np.ones(1)
-        T[0, 2, 3] = -float(model.vertices[:, 2].min())
-        max_poses = 1
-    else:
-        mesh = trimesh.Trimesh(model.vertices.astype(np.float64), model.faces, process=False)
-        try:
-            # Resting poses depend only on the hull and the centre of mass: the hull is much faster.
-            com = mesh.center_mass if mesh.is_watertight else mesh.centroid
-            T, p = trimesh.poses.compute_stable_poses(mesh.convex_hull, center_mass=com, n_samples=1)
-        except Exception:  # degenerate hulls (flat meshes): rest on the model's own XY plane
-            T, p = np.eye(4)[None], np.ones(1)
-    if len(T) == 0:
-        T, p = np.eye(4)[None], np.ones(1)
-    order = np.argsort(-p)[:max_poses]
-    T, p = T[order], p[order] / p[order].sum()
-    foot = []
-    for Ti in T:
-        v = model.vertices.astype(np.float64) @ Ti[:3, :3].T + Ti[:3, 3]
-        xy = v[:, :2]
-        try:
-            foot.append(xy[ConvexHull(xy).vertices])
-        except Exception:
-            foot.append(np.array([xy.min(0), [xy.max(0)[0], xy.min(0)[1]], xy.max(0), [xy.min(0)[0], xy.max(0)[1]]]))
-    return _StableSet(T, p, foot)
 
 
 # ---------------------------------------------------------------- appearance
@@ -221,7 +182,7 @@ class _Footprints:
         return True
 
 
-def _place(rng, fp: _Footprints, stable: _StableSet, radius: float) -> Pose | None:
+def _place(rng, fp: _Footprints, stable: RestingPoses, radius: float) -> Pose | None:
     for _ in range(60):
         k = rng.choice(len(stable.probs), p=stable.probs)
         yaw = rng.uniform(0, 2 * np.pi)
@@ -283,7 +244,7 @@ def generate(
     from finepose.models.articulated import ArticulatedModel
 
     # Articulated objects rest in poses of their sampled configuration, found per instance.
-    stables = {k: stable_poses(m, upright=config.rest == "upright") for k, m in models.items() if not isinstance(m, ArticulatedModel)}
+    stables = {k: resting_poses(m, upright=config.rest == "upright") for k, m in models.items() if not isinstance(m, ArticulatedModel)}
     ids = sorted(models)
     with atomic_path(out_dir) as tmp:
         tmp.mkdir(parents=True)
@@ -312,7 +273,7 @@ def _write_scene(scene_id, scene_dir: Path, models, ids, stables, photos, camera
         else:  # articulated: a configuration uniform within the limits, then its resting poses
             joints = m.sample_q(rng)
             m = m.posed(joints)
-            stable = stable_poses(m, upright=cfg.rest == "upright")
+            stable = resting_poses(m, upright=cfg.rest == "upright")
         pose = _place(rng, fp, stable, radius)
         if pose is None:
             continue
@@ -322,7 +283,7 @@ def _write_scene(scene_id, scene_dir: Path, models, ids, stables, photos, camera
         raise FineposeError(f"scene {scene_id}: no object could be placed on the table")
     for _ in range(int(rng.integers(cfg.distractors[0], cfg.distractors[1] + 1))):
         d = _distractor(rng)
-        pose = _place(rng, fp, stable_poses(d, 3), radius * 1.3)
+        pose = _place(rng, fp, resting_poses(d, 3), radius * 1.3)
         if pose is not None:
             placed.append(_Placed(d, pose, tuple(rng.uniform(0.1, 0.95, 3)), False))
     table = _quad_model(6000.0, _texture(rng, photos), float(rng.uniform(4, 14)), "table")

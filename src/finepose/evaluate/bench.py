@@ -39,6 +39,7 @@ class EvalConfig:
     init_trans_frac: float = 0.1
     init_depth_frac: float = 0.05
     oracle_mask: bool = False
+    oracle_table: bool = False
     init_joint_deg: float = 20.0
     seed: int = 0
     options: dict[str, Any] = field(default_factory=dict)
@@ -282,7 +283,15 @@ def run_image(job: ImageJob, cfg: EvalConfig) -> dict[str, Any]:
         t_img = 0.0
         if cfg.tier == "full":
             t0 = time.perf_counter()
-            found = st.estimator.estimate_image(image, im.camera)
+            if cfg.oracle_table:
+                from finepose.coarse.plane import SupportPlane
+
+                if im.world_pose is None:
+                    raise FineposeError(f"{im.scene_dir}: --oracle-table needs cam_R_w2c and cam_t_w2c in scene_camera.json "
+                                        f"(image {im.im_id}), the world's z = 0 being the table (as finepose synth writes)")
+                found = st.estimator.estimate_image(image, im.camera, table=SupportPlane.from_world(im.world_pose.R, im.world_pose.t))
+            else:
+                found = st.estimator.estimate_image(image, im.camera)
             t_img = time.perf_counter() - t0
             n_est = len(found)
             for e in found:
@@ -358,8 +367,14 @@ def run_eval(
     cls = get_estimator_class(cfg.estimator)
     if cfg.tier not in cls.tiers:
         raise FineposeError(f"estimator {cfg.estimator!r} supports tier {', '.join(cls.tiers)}, not {cfg.tier!r}")
+    if cfg.oracle_table and (cfg.tier != "full" or not cls.takes_table):
+        raise FineposeError(f"--oracle-table is for the full tier of an estimator that uses a known table (pipeline), "
+                            f"not {cfg.estimator!r} in tier {cfg.tier!r}")
     ds = BopDataset(cfg.dataset, cfg.split)
     jobs, source = select_jobs(ds, cfg.targets, cfg.limit)
+    if cfg.oracle_table and jobs and ds.image(jobs[0].scene_id, jobs[0].im_id).world_pose is None:
+        raise FineposeError(f"{ds.root}: --oracle-table needs cam_R_w2c and cam_t_w2c in scene_camera.json, the world's "
+                            f"z = 0 being the table (as finepose synth writes); scene {jobs[0].scene_id} image {jobs[0].im_id} has none")
     if (scheduler is not None or workers > 1) and str(cfg.options.get("processes", "1")).strip() != "1":
         raise FineposeError("--option processes starts processes of its own on each image, which Dask's workers "
                             "cannot: in the full tier --workers N alone puts N processes on each image, "
@@ -536,7 +551,7 @@ def summarize(cfg: EvalConfig, rows, outs, source: str, n_workers: int, wall_s: 
         "options": cfg.options, "n_images": len(outs), "n_targets": len(rows), "n_targets_counted": len(counted),
         "targets": source,
         "init": {"rot_deg": cfg.init_rot_deg, "trans_frac": cfg.init_trans_frac, "depth_frac": cfg.init_depth_frac} if cfg.tier == "refine" else None,
-        "oracle_mask": cfg.oracle_mask, "seed": cfg.seed,
+        "oracle_mask": cfg.oracle_mask, "oracle_table": cfg.oracle_table, "seed": cfg.seed,
         "metrics": metrics,
         "per_object": per_obj,
         "timing": {

@@ -85,6 +85,8 @@ class Estimator:
     has_coarse: ClassVar[bool] = False
     #: Takes a ``processes`` option for the full tier: that many processes on each image.
     processes_per_image: ClassVar[bool] = False
+    #: Uses a known table plane in the full tier (``estimate_image(table=)``, ``--oracle-table``).
+    takes_table: ClassVar[bool] = False
 
     def __init__(self, models: Mapping[int, ObjectModel], **options: Any):
         self.models = dict(models)
@@ -95,8 +97,9 @@ class Estimator:
         """One object of the ``refine`` or ``box`` tier."""
         raise FineposeError(f"estimator {self.name!r} does not support per-target tiers")
 
-    def estimate_image(self, image: np.ndarray, camera: Camera) -> list[Estimate]:
-        """Every object found in the image (``full`` tier)."""
+    def estimate_image(self, image: np.ndarray, camera: Camera, table: Any = None) -> list[Estimate]:
+        """Every object found in the image (``full`` tier); ``table``: the plane the objects rest on
+        (a :class:`~finepose.coarse.plane.SupportPlane`), for estimators that take one."""
         raise FineposeError(f"estimator {self.name!r} does not support the full tier")
 
 

@@ -176,7 +176,7 @@ figure{{display:inline-block;margin:4px}} figcaption{{font-size:12px}}</style></
 <h1>finepose eval</h1>
 <p>estimator <b>{html.escape(s['estimator'])}</b>, tier <b>{html.escape(s['tier'])}</b>, dataset {html.escape(s['dataset'])}
 (split {html.escape(s['split'])}): {s['n_images']} images, {s['n_targets']} targets ({s['n_targets_counted']} at least 10% visible count
-in the metrics); targets: {html.escape(str(s['targets']))}; init {html.escape(json.dumps(s['init']))}; oracle mask {s['oracle_mask']}; seed {s['seed']}.</p>
+in the metrics); targets: {html.escape(str(s['targets']))}; init {html.escape(json.dumps(s['init']))}; oracle mask {s['oracle_mask']}; oracle table {s.get('oracle_table', False)}; seed {s['seed']}.</p>
 <h2>Metrics</h2><table>{metric_rows}</table>
 <h2>Error distributions</h2><img src="cdf.png" width="1400">
 <h2>Per object</h2><table><tr><th>obj</th>{''.join(f'<th>{c}</th>' for c in cols)}</tr>{obj_rows}</table>
