@@ -335,6 +335,8 @@ def test_table_plane_from_world_and_json_and_bad_ones():
     assert np.allclose(again.normal, plane.normal) and again.offset_mm == pytest.approx(plane.offset_mm)
     scaled = SupportPlane.from_dict({"normal": (3 * plane.normal).tolist(), "offset_mm": plane.offset_mm})
     assert np.linalg.norm(scaled.normal) == pytest.approx(1.0)
+    back = SupportPlane.from_dict(plane.to_dict())
+    assert np.allclose(back.normal, plane.normal) and back.offset_mm == plane.offset_mm
     with pytest.raises(FineposeError, match="t.json: a table plane needs"):
         SupportPlane.from_dict({"up": [0, 0, 1]}, "t.json")
     with pytest.raises(FineposeError, match="t.json: the camera must be above"):

@@ -290,3 +290,8 @@ def test_a_known_table_tells_a_box_from_its_double(box_model, renderer):
     for e in found:
         assert np.linalg.norm(e.pose.t - truths[e.obj_id].t) < 0.03 * truths[e.obj_id].t[2]
         assert e.extra["table_tilt_deg"] < 3.0 and e.extra["table_depth_misfit"] < 0.03
+    from finepose.pipeline import ProposalPool
+
+    with ProposalPool(lib, models, 2) as pool:  # the table and the resting shapes reach its processes
+        pooled = find_objects(image, cam, lib, models, PipelineOptions(), proposals=props, renderer=renderer, table=table, pool=pool)
+    assert [(e.obj_id, e.pose.t.tolist()) for e in pooled] == [(e.obj_id, e.pose.t.tolist()) for e in found]

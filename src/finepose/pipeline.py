@@ -239,10 +239,13 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
                                     threads=pool.processes if pool is not None else 1)
         proposals = classical if proposals is None else [*proposals, *classical]
     plan = _plan(proposals, library, models, opt)
+    # The resting poses (~0.5 s per model, cached on this process's models) go to the pool's
+    # processes with each task rather than being made in each of them.
+    shapes = _resting_shapes(models) if table is not None else None
     if pool is not None and len(plan) > 1:
-        per_proposal = pool.map(image, camera, plan, opt, table)
+        per_proposal = pool.map(image, camera, plan, opt, table, shapes)
     else:
-        per_proposal = [_estimate_proposal(p, n, image, camera, library, models, opt, renderer, table) for p, n in plan]
+        per_proposal = [_estimate_proposal(p, n, image, camera, library, models, opt, renderer, table, shapes) for p, n in plan]
     found = [e for ests in per_proposal for e in ests]
     # Each estimate's rigid mesh (an articulated object's posed at its joint values).
     meshes = [rigid_model(models[e.obj_id], e.extra.get("joints")) for e in found]
@@ -299,35 +302,39 @@ def proposal_hypotheses(p: Proposal, image: np.ndarray, camera: Camera, library:
 
 
 def _resting_shapes(models: Mapping[int, ObjectModel]) -> dict:
-    """The :class:`~finepose.coarse.plane.RestingShape` of every rigid model (articulated ones have none)."""
+    """The :class:`~finepose.coarse.plane.RestingShape` of every rigid model (articulated ones
+    have none), cached on the models."""
     from finepose.coarse.plane import resting_shape
     from finepose.models.articulated import ArticulatedModel
 
     return {o: resting_shape(m) for o, m in models.items() if not isinstance(m, ArticulatedModel)}
 
 
-def on_table(hyps: Sequence, table: SupportPlane, models: Mapping[int, ObjectModel], opt: PipelineOptions) -> list:
+def on_table(hyps: Sequence, table: SupportPlane, shapes: Mapping, opt: PipelineOptions) -> list:
     """Coarse hypotheses ``hyps`` with their scores less their
-    :func:`~finepose.coarse.plane.plane_penalty` on ``table``, best first (ties in their order)."""
+    :func:`~finepose.coarse.plane.plane_penalty` on ``table`` (``shapes``: the objects'
+    :class:`~finepose.coarse.plane.RestingShape`; objects without one keep their scores), best
+    first (ties in their order)."""
     from dataclasses import replace
 
-    from finepose.coarse.plane import plane_misfit
+    from finepose.coarse.plane import plane_penalty
 
-    shapes = _resting_shapes({h.obj_id: models[h.obj_id] for h in hyps})
     score = np.array([h.score for h in hyps], np.float64)
-    for o, shape in shapes.items():
+    for o in {h.obj_id for h in hyps} & set(shapes):
         i = [k for k, h in enumerate(hyps) if h.obj_id == o]
-        depth, tilt, _ = plane_misfit(table, shape, np.stack([hyps[k].pose.R for k in i]), np.stack([hyps[k].pose.t for k in i]))
-        score[i] -= opt.table_depth_weight * depth + opt.table_tilt_weight * tilt
+        score[i] -= plane_penalty(table, shapes[o], np.stack([hyps[k].pose.R for k in i]), np.stack([hyps[k].pose.t for k in i]),
+                                  opt.table_depth_weight, opt.table_tilt_weight)
     return [replace(hyps[k], score=float(score[k])) for k in np.argsort(-score, kind="stable")]
 
 
 def rank_candidates(p: Proposal, image: np.ndarray, camera: Camera, library: Library, models: Mapping[int, ObjectModel],
                     opt: PipelineOptions, renderer: Renderer | None = None,
-                    edges: EdgeMap | None = None, table: SupportPlane | None = None) -> tuple[list[int], list]:
+                    edges: EdgeMap | None = None, table: SupportPlane | None = None,
+                    shapes: Mapping | None = None) -> tuple[list[int], list]:
     """A proposal's candidate objects (those with models) best first, and the coarse hypotheses
     (best first, :func:`proposal_hypotheses`; with a known ``table`` their scores less their
-    distance from resting on it, see :func:`on_table`). The candidates
+    distance from resting on it, see :func:`on_table`; ``shapes``: the models' resting shapes, if
+    already made). The candidates
     are those among the best ``opt.top_k`` x (number of candidates) hypotheses, ranked by their
     best hypothesis's score plus ``opt.colour_weight`` x their score in the proposal and, with two
     or more, ``opt.choice_gradient_weight`` x the gradient agreement and
@@ -340,7 +347,7 @@ def rank_candidates(p: Proposal, image: np.ndarray, camera: Camera, library: Lib
     cands = [o for o in p.obj_ids if o in models]
     hyps = proposal_hypotheses(p, image, camera, library, models, opt, table)
     if table is not None:
-        hyps = on_table(hyps, table, models, opt)
+        hyps = on_table(hyps, table, shapes if shapes is not None else _resting_shapes({o: models[o] for o in cands}), opt)
     best: dict[int, Hypothesis] = {}
     for h in hyps[: opt.top_k * len(cands)]:  # the ranking's filter, whatever the prescreen's pool
         best.setdefault(h.obj_id, h)  # best first
@@ -407,7 +414,7 @@ def prescreen_hypotheses(hyps: Sequence, image: np.ndarray, camera: Camera, mode
 
 
 def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, models, opt: PipelineOptions,
-                       renderer, table: SupportPlane | None = None) -> list[Estimate]:
+                       renderer, table: SupportPlane | None = None, shapes: Mapping | None = None) -> list[Estimate]:
     """One proposal's estimates: its candidate objects ranked by :func:`rank_candidates` (best
     coarse hypothesis, colour evidence and, with several, the rendered model's agreement with the
     image), the best ``n_objects`` refined from ``top_k`` starts (see ``prescreen``). Only
@@ -418,7 +425,9 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
 
     # The edges around the proposal serve the candidates' ranking and the prescreen alike.
     edges = _region_edges(image, p.box) if opt.refine else None
-    ranked, hyps = rank_candidates(p, image, camera, library, models, opt, renderer, edges, table)
+    if table is not None and shapes is None:
+        shapes = _resting_shapes(models)
+    ranked, hyps = rank_candidates(p, image, camera, library, models, opt, renderer, edges, table, shapes)
     out: list[Estimate] = []
     for o in ranked[:n_objects]:
         mine = [h for h in hyps if h.obj_id == o]
@@ -456,8 +465,7 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
             shade = shading_agreement(renderer, camera, m, est.pose, image)
         est.extra.update(fit_score=est.score, shading=shade, proposal_score=p.score, exemplar=won.exemplar, roll_deg=won.roll_deg)
         est.score = 0.5 * (est.score + max(shade, 0.0))
-        shapes = _resting_shapes({o: models[o]}) if table is not None else {}
-        if o in shapes:
+        if table is not None and o in shapes:
             from finepose.coarse.plane import plane_misfit, rest_on
 
             depth, tilt, _ = plane_misfit(table, shapes[o], est.pose.R[None], est.pose.t[None])
@@ -493,7 +501,6 @@ class ProposalPool:
         for m in models.values():
             if isinstance(m, ObjectModel):
                 m.proxy()  # simplified once here, not in every process
-        _resting_shapes(models)  # likewise (cached on the models)
         # Spawned, not forked: a forked child would inherit this process's GL context.
         self._pool = ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"), initializer=_pool_init,
                                          initargs=(library, dict(models)))
@@ -501,13 +508,13 @@ class ProposalPool:
         self.library, self.models = library, models
 
     def map(self, image: np.ndarray, camera: Camera, plan: Sequence[tuple[Proposal, int]],
-            opt: PipelineOptions, table: SupportPlane | None = None) -> list[list[Estimate]]:
+            opt: PipelineOptions, table: SupportPlane | None = None, shapes: Mapping | None = None) -> list[list[Estimate]]:
         """:func:`_estimate_proposal` of every (proposal, objects) pair of ``plan``, in its order
-        (``table``: the known table or None)."""
+        (``table``: the known table or None, ``shapes`` the models' resting shapes with it)."""
         from concurrent.futures.process import BrokenProcessPool
 
         try:
-            return list(self._pool.map(_pool_task, [(image, camera, p, n, opt, table) for p, n in plan]))
+            return list(self._pool.map(_pool_task, [(image, camera, p, n, opt, table, shapes) for p, n in plan]))
         except BrokenProcessPool:
             raise FineposeError("a proposal process died (out of memory, or no OpenGL context in it?); "
                                 "run with one process to see why") from None
@@ -546,9 +553,9 @@ def _pool_init(library: Library, models: dict) -> None:
 
 
 def _pool_task(args) -> list[Estimate]:
-    image, camera, p, n, opt, table = args
+    image, camera, p, n, opt, table, shapes = args
     st = _POOL_STATE
-    return _estimate_proposal(p, n, image, camera, st["library"], st["models"], opt, st["renderer"], table)
+    return _estimate_proposal(p, n, image, camera, st["library"], st["models"], opt, st["renderer"], table, shapes)
 
 
 def _forget_posed(renderer: Renderer, meshes: Sequence[ObjectModel], models: Mapping[int, ObjectModel]) -> None:
