@@ -361,3 +361,17 @@ def test_rest_on_sets_a_tilted_floating_pose_down_on_the_table(box_model):
     assert plane_misfit(plane, shape, off.R[None], off.t[None])[1][0] == pytest.approx(8.0, abs=1e-6)
     back = rest_on(plane, shape, off)
     assert np.allclose(back.R, pose.R, atol=1e-9) and np.allclose(back.t, pose.t, atol=1e-6)
+
+
+def test_table_of_poses_finds_the_plane_two_objects_share(box_model):
+    """Two boxes resting on one table, and one standing on another plane: the table two of them
+    share is found; one object alone gives no table."""
+    from finepose.coarse.plane import resting_shape, table_of_poses
+
+    plane, a = _table_scene(box_model, xy_mm=(-80.0, 40.0), k=0, turn_deg=10.0)
+    _, b = _table_scene(box_model, xy_mm=(90.0, -30.0), k=2, turn_deg=-50.0)
+    _, c = _table_scene(box_model, distance_mm=600.0, elevation_deg=70.0, k=1)  # on another plane
+    shape = resting_shape(box_model)
+    found = table_of_poses([shape] * 3, [a, b, c])
+    assert found.normal @ plane.normal > np.cos(np.radians(0.01)) and found.offset_mm == pytest.approx(plane.offset_mm)
+    assert table_of_poses([shape], [a]) is None

@@ -223,7 +223,7 @@ class _TableEstimator(Estimator):
         return []
 
 
-def test_oracle_table_is_the_plane_the_synthetic_objects_rest_on(tmp_path, lmo_models, renderer, lmo_dataset):
+def test_oracle_table_is_the_plane_the_objects_rest_on(tmp_path, lmo_models, renderer, lmo_dataset):
     from finepose.coarse.plane import plane_misfit, resting_shape
     from finepose.data.bop import BopDataset
     from finepose.data.synth import SynthConfig, generate
@@ -239,5 +239,10 @@ def test_oracle_table_is_the_plane_the_synthetic_objects_rest_on(tmp_path, lmo_m
             assert depth[0] < 1e-3 and tilt[0] < 0.1
     with pytest.raises(FineposeError, match="--oracle-table is for the full tier"):
         run_eval(EvalConfig(dataset=str(root), estimator="init", oracle_table=True))
-    with pytest.raises(FineposeError, match="--oracle-table needs cam_R_w2c"):
-        run_eval(EvalConfig(dataset=str(lmo_dataset.root), estimator="_table", tier="full", oracle_table=True))
+    # Real LM-O has no table pose: the plane most annotated objects rest on by their true poses.
+    _TableEstimator.seen.clear()
+    run_eval(EvalConfig(dataset=str(lmo_dataset.root), estimator="_table", tier="full", oracle_table=True, limit=2))
+    for table, im in zip(_TableEstimator.seen, lmo_dataset.images()):
+        misfits = [plane_misfit(table, resting_shape(lmo_models[g.obj_id]), g.pose.R[None], g.pose.t[None]) for g in im.gt]
+        # Most of the 8 objects, within a few deg and mm: the real objects sit on the table a little off their resting poses.
+        assert sum(depth[0] < 0.02 and tilt[0] < 6.0 for depth, tilt, _ in misfits) >= 5

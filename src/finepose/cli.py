@@ -491,7 +491,7 @@ def eval_cmd(
     init_depth_frac: float = typer.Option(0.05, "--init-depth-frac", help="refine tier: depth shift, x z."),
     init_joint_deg: float = typer.Option(20.0, "--init-joint-deg", help="refine tier, articulated objects: offset of every revolute joint, deg (prismatic joints: 20% of their range)."),
     oracle_mask: bool = typer.Option(False, "--oracle-mask", help="Also give the estimator the true visible mask."),
-    oracle_table: bool = typer.Option(False, "--oracle-table", help="full tier: also give the estimator the table plane (the world's z = 0 of scene_camera.json's cam_R_w2c / cam_t_w2c, as finepose synth writes)."),
+    oracle_table: bool = typer.Option(False, "--oracle-table", help="full tier: also give the estimator the table plane (the world's z = 0 of scene_camera.json's cam_R_w2c / cam_t_w2c, as finepose synth writes; without them the plane most annotated objects rest on by their true poses)."),
     workers: int = typer.Option(1, "--workers", help="Local Dask worker processes (1: run in this process); the full tier of pipeline and nearest-exemplar puts them on each image in turn instead."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Address of a running Dask scheduler (instead of --workers)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the initial-pose perturbations."),

@@ -12,7 +12,7 @@ the camera, at the origin, is above it)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -127,3 +127,30 @@ def rest_on(plane: SupportPlane, shape: RestingShape, pose: Pose) -> Pose:
     R = turn @ pose.R
     _, _, scale = plane_misfit(plane, shape, R[None], pose.t[None])
     return Pose(R, pose.t * scale[0]) if np.isfinite(scale[0]) else pose
+
+
+def table_of_poses(shapes: Sequence[RestingShape], poses: Sequence[Pose], max_angle_deg: float = 8.0,
+                   max_offset_frac: float = 0.05) -> SupportPlane | None:
+    """The plane that most of the objects at ``poses`` (with their ``shapes``) rest on, each in one
+    of its resting poses — e.g. a scene's table from its annotated poses where the data carry no
+    table pose: of the planes every object's resting poses stand on (the camera above), the one
+    that the most other objects share (normals within ``max_angle_deg``, offsets within
+    ``max_offset_frac``), its normal and offset averaged over them; None where no two agree."""
+    planes = []
+    for i, (shape, pose) in enumerate(zip(shapes, poses)):
+        n = shape.ups @ pose.R.T
+        d = (shape.hull_mm @ shape.ups.T).min(axis=0) + n @ pose.t
+        planes += [(i, n[k], float(d[k])) for k in range(len(d)) if d[k] < 0]
+    cos = np.cos(np.radians(max_angle_deg))
+    best: dict = {}
+    for _, n, d in planes:
+        agree: dict = {}
+        for j, n2, d2 in planes:
+            if j not in agree and n @ n2 > cos and abs(d2 / d - 1) < max_offset_frac:
+                agree[j] = (n2, d2)
+        if len(agree) > len(best):
+            best = agree
+    if len(best) < 2:
+        return None
+    normal = np.mean([v[0] for v in best.values()], axis=0)
+    return SupportPlane(normal, float(np.median([v[1] for v in best.values()])))

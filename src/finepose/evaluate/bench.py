@@ -267,6 +267,20 @@ def _match_full(st: _WorkerState, im: BopImage, targets: list, ests: list[Estima
     return match_estimates(gts, ests, boxes)
 
 
+def _true_table(st: _WorkerState, im: BopImage):
+    """The image's table for ``--oracle-table``: the world's z = 0 (+z up) where the scene camera
+    has ``cam_R_w2c`` / ``cam_t_w2c`` (as ``finepose synth`` writes), else the plane most of the
+    annotated rigid objects rest on by their true poses (:func:`~finepose.coarse.plane.table_of_poses`;
+    None where no two agree)."""
+    from finepose.coarse.plane import SupportPlane, resting_shape, table_of_poses
+    from finepose.models.articulated import ArticulatedModel
+
+    if im.world_pose is not None:
+        return SupportPlane.from_world(im.world_pose.R, im.world_pose.t)
+    rigid = [g for g in im.gt if not isinstance(st.models[g.obj_id], ArticulatedModel)]
+    return table_of_poses([resting_shape(st.models[g.obj_id]) for g in rigid], [g.pose for g in rigid])
+
+
 def run_image(job: ImageJob, cfg: EvalConfig) -> dict[str, Any]:
     """Evaluate one image: run the estimator on its targets and measure every target."""
     t_start = time.perf_counter()
@@ -284,12 +298,7 @@ def run_image(job: ImageJob, cfg: EvalConfig) -> dict[str, Any]:
         if cfg.tier == "full":
             t0 = time.perf_counter()
             if cfg.oracle_table:
-                from finepose.coarse.plane import SupportPlane
-
-                if im.world_pose is None:
-                    raise FineposeError(f"{im.scene_dir}: --oracle-table needs cam_R_w2c and cam_t_w2c in scene_camera.json "
-                                        f"(image {im.im_id}), the world's z = 0 being the table (as finepose synth writes)")
-                found = st.estimator.estimate_image(image, im.camera, table=SupportPlane.from_world(im.world_pose.R, im.world_pose.t))
+                found = st.estimator.estimate_image(image, im.camera, table=_true_table(st, im))
             else:
                 found = st.estimator.estimate_image(image, im.camera)
             t_img = time.perf_counter() - t0
@@ -372,9 +381,6 @@ def run_eval(
                             f"not {cfg.estimator!r} in tier {cfg.tier!r}")
     ds = BopDataset(cfg.dataset, cfg.split)
     jobs, source = select_jobs(ds, cfg.targets, cfg.limit)
-    if cfg.oracle_table and jobs and ds.image(jobs[0].scene_id, jobs[0].im_id).world_pose is None:
-        raise FineposeError(f"{ds.root}: --oracle-table needs cam_R_w2c and cam_t_w2c in scene_camera.json, the world's "
-                            f"z = 0 being the table (as finepose synth writes); scene {jobs[0].scene_id} image {jobs[0].im_id} has none")
     if (scheduler is not None or workers > 1) and str(cfg.options.get("processes", "1")).strip() != "1":
         raise FineposeError("--option processes starts processes of its own on each image, which Dask's workers "
                             "cannot: in the full tier --workers N alone puts N processes on each image, "
