@@ -32,6 +32,16 @@ def test_library_round_trip(tmp_path, small_library):
         Library.load(tmp_path / "partial.npz")
 
 
+def test_library_models_of_another_unit_are_refused(small_library, lmo_root):
+    """The library's models at its own scale load; the same folder read at 1000x (a library built
+    from metre meshes given a folder of mm ones) is a one-line error, not objects 1000x too big."""
+    from dataclasses import replace
+
+    assert sorted(small_library.load_models(lmo_root / "models")) == [1, 5, 9]
+    with pytest.raises(FineposeError, match="models in another unit"):
+        replace(small_library, models_scale=1000.0).load_models(lmo_root / "models")
+
+
 def test_library_errors(tmp_path):
     with pytest.raises(FineposeError, match="no such library"):
         Library.load(tmp_path / "none.npz")

@@ -174,6 +174,14 @@ class Library:
         missing = sorted(set(self.object_ids) - set(ms))
         if missing:
             raise FineposeError(f"{src}: has no models of the library's object ids {missing}")
+        for o in self.object_ids:
+            # The exemplars' widest view is about the model's diameter (0.7-1.25 of it for every
+            # library measured); a model of another unit would find nothing, silently.
+            seen_mm = float(self.side_distance[self.obj_ids == o].max()) / self.focal_px
+            if not 0.4 < seen_mm / max(ms[o].diameter_mm, 1e-9) < 2.5:
+                raise FineposeError(f"{src}: object {o} is {ms[o].diameter_mm:.4g} mm across at the library's scale "
+                                    f"{self.models_scale:g}, but its exemplars show it {seen_mm:.4g} mm across: models in "
+                                    f"another unit than the library was built from ({self.models_source})?")
         return {k: m for k, m in ms.items() if k in set(self.object_ids)}
 
     def exemplar_joints(self, exemplar: int) -> dict[str, float] | None:
