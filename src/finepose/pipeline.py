@@ -420,13 +420,12 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
     image), the best ``n_objects`` refined from ``top_k`` starts (see ``prescreen``). Only
     candidates among the proposal's ``top_k`` x (number of candidates) best hypotheses are ranked:
     the coarse scores filter, colour and appearance order what passes. Candidates without colours
-    share one evidence map, so shape and appearance alone tell them apart."""
+    share one evidence map, so shape and appearance alone tell them apart. With a known
+    ``table``, ``shapes`` holds every model's resting shape (made once by :func:`find_objects`)."""
     from finepose.fine.refine import refine, shading_agreement, silhouette_iou
 
     # The edges around the proposal serve the candidates' ranking and the prescreen alike.
     edges = _region_edges(image, p.box) if opt.refine else None
-    if table is not None and shapes is None:
-        shapes = _resting_shapes(models)
     ranked, hyps = rank_candidates(p, image, camera, library, models, opt, renderer, edges, table, shapes)
     out: list[Estimate] = []
     for o in ranked[:n_objects]:

@@ -60,16 +60,7 @@ def _cell_histograms(g: np.ndarray, cr: int, cc: int) -> np.ndarray:
     return hist
 
 
-def _compiled_cell_histograms():
-    from numba import njit
-
-    try:
-        return njit(cache=True, nogil=True)(_cell_histograms)
-    except RuntimeError:  # no writable place for numba's cache
-        return njit(nogil=True)(_cell_histograms)
-
-
-_CELL_HISTOGRAMS = None
+_CELL_HISTOGRAMS = None  # compiled on the first call (numba is imported only then)
 
 
 def hog_features(gray: np.ndarray) -> np.ndarray:
@@ -83,7 +74,9 @@ def hog_features(gray: np.ndarray) -> np.ndarray:
     ms a crop and NumPy's whole-stack arithmetic ~1 ms (here ~0.1 ms)."""
     global _CELL_HISTOGRAMS
     if _CELL_HISTOGRAMS is None:
-        _CELL_HISTOGRAMS = _compiled_cell_histograms()
+        from finepose.jit import compiled
+
+        _CELL_HISTOGRAMS = compiled(_cell_histograms)
     g = np.asarray(gray, dtype=np.float64)
     single = g.ndim == 2
     if single:

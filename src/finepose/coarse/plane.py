@@ -82,7 +82,7 @@ def resting_shape(model: ObjectModel, max_poses: int = 12) -> RestingShape:
 
     cached = getattr(model, "_resting_shape", None)
     if cached is None or cached[0] != max_poses:
-        shape = RestingShape(resting_poses(model, max_poses).up_directions, model.hull_vertices.astype(np.float64))
+        shape = RestingShape(resting_poses(model, max_poses, footprints=False).up_directions, model.hull_vertices.astype(np.float64))
         cached = model._resting_shape = (max_poses, shape)
     return cached[1]
 

@@ -31,10 +31,11 @@ class RestingPoses:
         return np.ascontiguousarray(self.transforms[:, 2, :3])
 
 
-def resting_poses(model: ObjectModel, max_poses: int = 6, upright: bool = False) -> RestingPoses:
-    """The model's ``max_poses`` most probable resting poses on a plane, with their footprints;
-    with ``upright`` the one pose standing on the model's own z axis (as LM-O's objects stand).
-    Degenerate hulls (flat meshes) rest on the model's own XY plane."""
+def resting_poses(model: ObjectModel, max_poses: int = 6, upright: bool = False, footprints: bool = True) -> RestingPoses:
+    """The model's ``max_poses`` most probable resting poses on a plane, with their footprints
+    (unless ``footprints`` is False: an empty list); with ``upright`` the one pose standing on the
+    model's own z axis (as LM-O's objects stand). Degenerate hulls (flat meshes) rest on the
+    model's own XY plane."""
     import trimesh
     from scipy.spatial import ConvexHull
 
@@ -55,7 +56,7 @@ def resting_poses(model: ObjectModel, max_poses: int = 6, upright: bool = False)
     order = np.argsort(-p)[:max_poses]
     T, p = T[order], p[order] / p[order].sum()
     foot = []
-    for Ti in T:
+    for Ti in T if footprints else ():
         v = model.vertices.astype(np.float64) @ Ti[:3, :3].T + Ti[:3, 3]
         xy = v[:, :2]
         try:

@@ -17,25 +17,16 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
-from numba import njit
 
 from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose
+from finepose.jit import compiled
 from finepose.models.object_model import ObjectModel
 
 SUBPIXEL_BITS = 8  # llvmpipe's FIXED_ORDER: vertex positions snap to 1/256 px
 
 
-def _compiled(fn):
-    """``fn`` compiled by numba, its machine code cached on disk where numba finds a writable place
-    (beside the source, or the user's cache); compiled afresh in each process where it finds none."""
-    try:
-        return njit(cache=True, nogil=True)(fn)
-    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
-        return njit(nogil=True)(fn)
-
-
-@_compiled
+@compiled
 def _rasterize_into(verts: np.ndarray, faces: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray,
                     instance_id: int, depth: np.ndarray, ids: np.ndarray) -> None:
     """Draw one mesh (vertices (N, 3) model frame, faces (F, 3)) at pose ``R, t`` into ``depth``
