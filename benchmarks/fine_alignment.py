@@ -82,7 +82,7 @@ def main() -> None:
         re = np.array([r["re"] for r in rows if np.isfinite(r["re"])])
         rmse = np.array([r["rmse"] for r in rows if np.isfinite(r["rmse"])])
         t = np.array([r["time_s"] for r in rows])
-        return f"{np.mean(re):.4f} / {np.mean(rmse):.4f} / {np.median(t):.2f}" if len(re) else "–"
+        return f"{np.mean(re):.5f} / {np.mean(rmse):.5f} / {np.median(t):.2f}" if len(re) else "–"
 
     for o in obj_ids + ["all"]:
         row = [str(o)]

@@ -501,6 +501,35 @@ def test_refine_restarts_when_the_silhouette_misses_the_mask(renderer, camera, l
             assert est.score >= first.score - 1e-9  # the first fit stays among the results
 
 
+def test_ensemble_runs_each_source_where_its_fit_scores_below_the_gate(renderer, camera, lmo_models):
+    """Where the ensemble's fit scores below ``source_fallback_score``, each single source runs
+    too and the best-scoring run is returned, with every run's score and all their time; at or
+    above it, or without a given mask, the ensemble's run alone."""
+    from finepose.fine.ensemble import SOURCES
+
+    duck = lmo_models[9]
+    truth = _truth(camera, Viewpoint(200, -30, 0, 900))
+    mask = _mask(renderer, camera, duck, truth)
+    start = _turned(truth, 15.0, shift=(5.0, 5.0, 45.0))
+    image = mask[..., None].repeat(3, 2).astype(np.uint8) * 200
+    kw = dict(mask=mask, hypothesis_score=0.0, hypothesis_iou=0.0, local_search_deg=(), depth_search_frac=0.0,
+              renderer=renderer)
+    alone = refine(image, camera, duck, start, features="ensemble", source_fallback_score=0.0, **kw)
+    assert alone.ok and "sources_tried" not in alone.extra
+    under = refine(image, camera, duck, start, features="ensemble", source_fallback_score=alone.score, **kw)
+    assert "sources_tried" not in under.extra and np.allclose(under.pose.R, alone.pose.R)
+    singles = {f: refine(image, camera, duck, start, features=f, **kw) for f in SOURCES}
+    over = refine(image, camera, duck, start, features="ensemble", source_fallback_score=alone.score + 0.01, **kw)
+    tried = over.extra["sources_tried"]
+    assert tried == pytest.approx({"ensemble": alone.score, **{f: e.score for f, e in singles.items()}})
+    assert over.score == pytest.approx(max(tried.values()))
+    won = max(singles.values(), key=lambda e: e.score) if over.score > alone.score else alone
+    assert np.allclose(over.pose.R, won.pose.R) and np.allclose(over.pose.t, won.pose.t)
+    assert over.time_s > alone.time_s
+    unmasked = refine(image, camera, duck, start, features="ensemble", source_fallback_score=2.0, **{**kw, "mask": None})
+    assert unmasked.ok and "sources_tried" not in unmasked.extra
+
+
 def test_local_rotation_starts_find_the_turn_back(renderer, camera, lmo_models):
     """A pose 8 deg off about one of the icosphere's axes: among the turned poses the one turned
     back is the truth itself, and it overlaps the true mask best."""

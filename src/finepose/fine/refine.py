@@ -330,6 +330,21 @@ def feature_anchors(
     return (mc.points_3d[final.model_idx], ip[final.image_idx]), counts
 
 
+def _with_source_fallback(call: dict, below: float) -> Estimate:
+    """:func:`refine` with the ensemble (``call``: its arguments) and, where that scores below
+    ``below``, with each single source too; the best-scoring of those runs, its time all of theirs.
+    Where the sources' agreed anchors led the fit astray, one source's own may not have."""
+    est = refine(**{**call, "source_fallback_score": 0.0})
+    if est.ok and est.score >= below:
+        return est
+    runs = [est] + [refine(**{**call, "features": name, "source_fallback_score": 0.0}) for name in SOURCES]
+    ok = [e for e in runs if e.ok]
+    best = max(ok, key=lambda e: e.score) if ok else est
+    best.extra["sources_tried"] = {name: (e.score if e.ok else None) for name, e in zip(("ensemble",) + tuple(SOURCES), runs)}
+    best.time_s = float(sum(e.time_s for e in runs))
+    return best
+
+
 def _hypotheses(init: Pose, model: ObjectModel, spread_deg: float) -> list[Pose]:
     """The initial pose, turned by +-``spread_deg`` about the camera's x and y axes (out-of-plane
     turns are where silhouettes mislead most), and its discrete-symmetry images."""
@@ -387,6 +402,7 @@ def refine(
     screen_iterations: int = 8,
     hypothesis_score: float = 0.8,
     hypothesis_iou: float = 0.99,
+    source_fallback_score: float = 0.5,
     depth_search_frac: float = 0.05,
     depth_profile_px: tuple[int, int] | None = None,
     local_search_deg: Sequence[float] = (8.0, 16.0),
@@ -454,6 +470,17 @@ def refine(
             to 0.99 at stop 25, with the mask cover: on the separate sets LM-O ADD-S 0.968 ->
             0.968, within 5 deg & 5 px 0.931 -> 0.942, YCB 0.949 -> 0.953, 0.869 -> 0.879, median
             0.21 -> 0.22 s (0.995: one more YCB target at 0.34 s).
+        source_fallback_score: with ``features="ensemble"`` and a given mask, where the fit
+            scores below this, the whole refinement runs again with each single source's
+            anchors and the best-scoring of the four runs is returned (``extra["sources_tried"]``:
+            each run's score; ``time_s``: all of theirs); 0: off. Where the sources' agreed
+            anchors lead the fit astray one source's own may not (synthetic LM-O, oracle masks:
+            an ape 10% visible, 9.4 deg off with the ensemble, 3.4 deg with buffer of HOG's
+            anchors). Test sets, oracle masks: it runs for 6 of LM-O's 353 objects and 9 of
+            YCB's 412; mean RE LM-O 0.00689 -> 0.00670 (buffer of HOG alone 0.00673, the
+            lowest single source), YCB 0.00854 unchanged (0.00867); gates of 0.6-0.95 no better
+            there. Not without a mask: the fit then scores lower and it would run for a quarter
+            of the objects (real LM-O: RE 0.0521 -> 0.0518, p90 0.58 -> 1.57 s per object).
         depth_search_frac: with a mask, the final pose's depth is searched within +-this
             fraction for the silhouette's best IoU with the mask (:func:`depth_search`; kept when
             the IoU gains over 0.002); 0: off. Same set: ADD-S(0.1 d) 0.958 -> 0.979 at 0.05
@@ -577,7 +604,8 @@ def refine(
         edges back, 0..1), RE and RMSE (normalised contour coordinates), iterations, the error
         trace (px) and time; ``failed`` says why when no pose could be given. ``extra`` holds
         ``start`` (which start won: the given ones, the restarts, the local search's, counted in
-        that order), ``restarts_tried`` (when the restart hypotheses ran), ``local_search_tried``
+        that order), ``restarts_tried`` (when the restart hypotheses ran), ``sources_tried``
+        (each source's score, when they ran: ``source_fallback_score``), ``local_search_tried``
         (when the local search ran),
         ``depth_profile`` and ``depth_search`` (scale and IoU before / after, when they moved the pose),
         ``unfaded_finish`` (IoU before / after) and ``shading_finish`` (the shading residual before and
@@ -585,6 +613,7 @@ def refine(
         scale of a kept refit) when they ran, ``init_score``
         and the feature ``matches`` kept per source.
     """
+    call = dict(locals())  # the arguments, for the single sources' runs below
     from finepose.models.articulated import ArticulatedModel
 
     if features not in FEATURES + ("none",):
@@ -602,6 +631,8 @@ def refine(
             raise FineposeError(f"articulated_options: {', '.join(bad)} not an option of refine_articulated here "
                                 f"(options: {', '.join(sorted(options))})")
         return refine_articulated(image, camera, model, init_pose, init_joints, **given, **extra)
+    if features == "ensemble" and source_fallback_score > 0 and mask is not None:
+        return _with_source_fallback(call, source_fallback_score)
     t0 = time.perf_counter()
     if segment_method not in SEGMENT_METHODS:
         raise FineposeError(f"segment_method must be one of {', '.join(SEGMENT_METHODS)}, got {segment_method!r}")
