@@ -528,6 +528,9 @@ def test_ensemble_runs_each_source_where_its_fit_scores_below_the_gate(renderer,
     assert over.time_s > alone.time_s
     unmasked = refine(image, camera, duck, start, features="ensemble", source_fallback_score=2.0, **{**kw, "mask": None})
     assert unmasked.ok and "sources_tried" not in unmasked.extra
+    behind = Pose(start.R, start.t * np.array([1.0, 1.0, -1.0]))
+    failed = refine(image, camera, duck, behind, features="ensemble", source_fallback_score=2.0, **kw)
+    assert not failed.ok and "behind the camera" in failed.failed and "sources_tried" not in failed.extra
 
 
 def test_local_rotation_starts_find_the_turn_back(renderer, camera, lmo_models):

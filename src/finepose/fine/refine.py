@@ -333,13 +333,13 @@ def feature_anchors(
 def _with_source_fallback(call: dict, below: float) -> Estimate:
     """:func:`refine` with the ensemble (``call``: its arguments) and, where that scores below
     ``below``, with each single source too; the best-scoring of those runs, its time all of theirs.
-    Where the sources' agreed anchors led the fit astray, one source's own may not have."""
+    Where the sources' agreed anchors led the fit astray, one source's own may not have. A failed
+    run returns as it is: what fails it (the input, a model out of view) fails every source."""
     est = refine(**{**call, "source_fallback_score": 0.0})
-    if est.ok and est.score >= below:
+    if not est.ok or est.score >= below:
         return est
     runs = [est] + [refine(**{**call, "features": name, "source_fallback_score": 0.0}) for name in SOURCES]
-    ok = [e for e in runs if e.ok]
-    best = max(ok, key=lambda e: e.score) if ok else est
+    best = max((e for e in runs if e.ok), key=lambda e: e.score)
     best.extra["sources_tried"] = {name: (e.score if e.ok else None) for name, e in zip(("ensemble",) + tuple(SOURCES), runs)}
     best.time_s = float(sum(e.time_s for e in runs))
     return best
@@ -480,7 +480,7 @@ def refine(
             YCB's 412; mean RE LM-O 0.00689 -> 0.00670 (buffer of HOG alone 0.00673, the
             lowest single source), YCB 0.00854 unchanged (0.00867); gates of 0.6-0.95 no better
             there. Not without a mask: the fit then scores lower and it would run for a quarter
-            of the objects (real LM-O: RE 0.0521 -> 0.0518, p90 0.58 -> 1.57 s per object).
+            of the objects (real LM-O: RE 0.0521 -> 0.0518, p90 0.58 -> 1.44 s per object).
         depth_search_frac: with a mask, the final pose's depth is searched within +-this
             fraction for the silhouette's best IoU with the mask (:func:`depth_search`; kept when
             the IoU gains over 0.002); 0: off. Same set: ADD-S(0.1 d) 0.958 -> 0.979 at 0.05
