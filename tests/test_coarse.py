@@ -349,6 +349,10 @@ def test_table_plane_from_world_and_json_and_bad_ones():
     assert np.allclose(back.normal, plane.normal) and back.offset_mm == plane.offset_mm
     with pytest.raises(FineposeError, match="t.json: a table plane needs"):
         SupportPlane.from_dict({"up": [0, 0, 1]}, "t.json")
+    with pytest.raises(FineposeError, match="t.json: a table plane needs"):
+        SupportPlane.from_dict([0, 0, 1, -300], "t.json")  # JSON that is no object
+    with pytest.raises(FineposeError, match="t.json: not a table plane"):
+        SupportPlane.from_dict(300, "t.json")
     with pytest.raises(FineposeError, match="t.json: the camera must be above"):
         SupportPlane.from_dict({"normal": [0, -1, 0], "offset_mm": 300.0}, "t.json")
     with pytest.raises(FineposeError, match="normal must be 3 finite numbers"):

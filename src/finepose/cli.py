@@ -376,10 +376,7 @@ def estimate_cmd(
         raise FineposeError(f"--workers must be at least 1, got {workers}")
     plane = None
     if table is not None:
-        d = read_json(table, "table plane JSON")
-        if not isinstance(d, dict):
-            raise FineposeError(f"{table}: a table plane JSON is an object with normal and offset_mm, or cam_R_w2c and cam_t_w2c")
-        plane = SupportPlane.from_dict(d, str(table))
+        plane = SupportPlane.from_dict(read_json(table, "table plane JSON"), str(table))  # any JSON: its own one-line errors
     files = list_images(images)
     cam = read_camera(camera, image_id=image_id, default_size=image_file_size(files[0]))
     lib = Library.load(library)
