@@ -58,6 +58,25 @@ def test_every_variant_trains_and_predicts_image_sized_masks(variant, backbone):
     assert len(out["boxes"]) == len(out["labels"]) == len(out["scores"])
 
 
+def test_mask_branch_trains_on_at_most_the_capped_positive_rois():
+    imgs, tg = _images_targets()
+    seen = []
+    losses = {}
+    for cap in (None, 3, 1000):
+        torch.manual_seed(0)
+        net = SegNet("deconv", "resnet18", 3, min_side_px=96, max_side_px=128)
+        net.roi_heads.mask_rois_per_image = cap
+        net.roi_heads.mask_head.register_forward_hook(lambda m, i, o: seen.append(len(i[0])))
+        torch.manual_seed(1)
+        losses[cap] = net(imgs, tg)
+        assert torch.isfinite(losses[cap]["loss_mask"])
+    # All positives: the two ground-truth boxes join the proposals, so there are more than 3 per image.
+    assert seen[0] > 2 * 3 and seen[1] == 2 * 3 and seen[2] == seen[0]
+    assert {k: float(v.detach()) for k, v in losses[1000].items()} == {k: float(v.detach()) for k, v in losses[None].items()}
+    with pytest.raises(FineposeError, match="--mask-rois-per-image"):
+        TrainConfig(mask_rois_per_image=0)
+
+
 def test_unknown_variant_or_backbone_is_refused():
     with pytest.raises(FineposeError, match="--variant"):
         SegNet("fcn", "resnet18", 2)

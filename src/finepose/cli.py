@@ -658,6 +658,8 @@ def train_seg_cmd(
     last_layer_lr_mult: float = typer.Option(10.0, "--last-layer-lr-mult", help="lr factor of the output layers (thesis: 10)."),
     batch_size: int = typer.Option(2, "--batch-size", help="Images per batch."),
     rois_per_image: int = typer.Option(128, "--rois-per-image", help="RoIs sampled per image."),
+    mask_rois_per_image: Optional[int] = typer.Option(None, "--mask-rois-per-image",
+                                                      help="The mask branch trains on at most this many positive RoIs per image (default: all)."),
     min_side_px: int = typer.Option(480, "--min-side-px", help="Images are scaled to this short side."),
     max_side_px: int = typer.Option(640, "--max-side-px", help="... and at most this long side."),
     hflip: bool = typer.Option(False, "--hflip", help="Random horizontal flips (off: mirrored objects do not exist)."),
@@ -681,7 +683,7 @@ def train_seg_cmd(
                       last_layer_lr_mult=last_layer_lr_mult, epochs=epochs, iterations=iterations, batch_size=batch_size,
                       rois_per_image=rois_per_image, lr=lr, lr_step=lr_step, warmup=warmup, min_side_px=min_side_px,
                       max_side_px=max_side_px, hflip=hflip, seed=seed, device=device, threads=threads,
-                      time_budget_min=time_budget_min, keep_every=keep_every)
+                      time_budget_min=time_budget_min, keep_every=keep_every, mask_rois_per_image=mask_rois_per_image)
     ds = open_dataset(dataset, split, require_masks=True)
     t0 = time.perf_counter()
     with _progress() as prog:

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
-from torchvision.models.detection.roi_heads import RoIHeads
+from torchvision.models.detection.roi_heads import RoIHeads, maskrcnn_inference, maskrcnn_loss
 from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead
 from torchvision.models.detection.transform import GeneralizedRCNNTransform, resize_boxes
 from torchvision.ops import MultiScaleRoIAlign
@@ -191,6 +191,52 @@ class SemanticHead(nn.Module):
         return F.interpolate(scores, size=size, mode="bilinear", align_corners=False)
 
 
+class SegRoIHeads(RoIHeads):
+    """torchvision's RoI heads with the mask branch trained on at most ``mask_rois_per_image``
+    positive RoIs per image (None: all of them, as torchvision). Of 128 sampled RoIs up to 32
+    are positive, mostly overlapping boxes of the same few objects, and the deconvolution head on
+    each was 40% of a training step's forward time (one thread, a network that finds the objects);
+    a random subset of them teaches the masks nearly as much. Inference is torchvision's."""
+
+    mask_rois_per_image: int | None = None
+
+    def has_mask(self) -> bool:
+        return False  # the mask branch runs in forward below, not in torchvision's
+
+    def _has_mask_branch(self) -> bool:
+        return self.mask_roi_pool is not None and self.mask_head is not None and self.mask_predictor is not None
+
+    def select_training_samples(self, proposals, targets):
+        sampled = super().select_training_samples(proposals, targets)
+        self._sampled = sampled  # (proposals, matched indices, labels, regression targets)
+        return sampled
+
+    def forward(self, features, proposals, image_shapes, targets=None):
+        result, losses = super().forward(features, proposals, image_shapes, targets)
+        if not self._has_mask_branch():
+            return result, losses
+        if self.training:
+            props, matched, labels, _ = self._sampled
+            del self._sampled
+            mask_props, pos_matched = [], []
+            for p, m, lab in zip(props, matched, labels):
+                pos = torch.where(lab > 0)[0]
+                cap = self.mask_rois_per_image
+                if cap is not None and len(pos) > cap:
+                    pos = pos[torch.randperm(len(pos), device=pos.device)[:cap]]
+                mask_props.append(p[pos])
+                pos_matched.append(m[pos])
+            logits = self.mask_predictor(self.mask_head(self.mask_roi_pool(features, mask_props, image_shapes)))
+            losses["loss_mask"] = maskrcnn_loss(logits, mask_props, [t["masks"] for t in targets],
+                                                [t["labels"] for t in targets], pos_matched)
+            return result, losses
+        boxes = [r["boxes"] for r in result]
+        logits = self.mask_predictor(self.mask_head(self.mask_roi_pool(features, boxes, image_shapes)))
+        for probs, r in zip(maskrcnn_inference(logits, [r["labels"] for r in result]), result):
+            r["masks"] = probs
+        return result, losses
+
+
 class SegNet(nn.Module):
     """Detector + instance masks (see the module's docstring).
 
@@ -234,7 +280,7 @@ class SegNet(nn.Module):
             head = DeconvMaskHead()
             mask_kw = dict(mask_roi_pool=MultiScaleRoIAlign(["0"], output_size=14, sampling_ratio=1), mask_head=head,
                            mask_predictor=PixelSoftmaxPredictor(head.out_channels, num_classes + 1))
-        self.roi_heads = RoIHeads(
+        self.roi_heads = SegRoIHeads(
             box_pool, TwoMLPHead(NECK_CHANNELS * 7 * 7, 256), FastRCNNPredictor(256, num_classes + 1),
             fg_iou_thresh=0.5, bg_iou_thresh=0.5, batch_size_per_image=rois_per_image, positive_fraction=0.25,
             bbox_reg_weights=None, score_thresh=0.05, nms_thresh=0.5, detections_per_img=detections_per_image, **mask_kw,

@@ -35,6 +35,9 @@ class TrainConfig:
         clip_grad_norm: gradient-norm cap (a guard against the first steps from random weights).
         checkpoint_every: iterations between checkpoints.
         keep_every: also keep a copy ``<out>.itNNNNN.pt`` every this many iterations.
+        mask_rois_per_image: the mask branch trains on at most this many of an image's positive
+            RoIs, drawn at random (None: all, up to a quarter of ``rois_per_image``; see
+            :class:`~finepose.cnn.nets.SegRoIHeads`).
     """
 
     variant: str = "deconv"
@@ -61,10 +64,13 @@ class TrainConfig:
     checkpoint_every: int = 50
     keep_every: int | None = None
     time_budget_min: float | None = None
+    mask_rois_per_image: int | None = None
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.rois_per_image < 1:
             raise FineposeError("--batch-size and --rois-per-image must be at least 1")
+        if self.mask_rois_per_image is not None and self.mask_rois_per_image < 1:
+            raise FineposeError("--mask-rois-per-image must be at least 1")
         if self.lr <= 0 or self.lr_step < 1:
             raise FineposeError("--lr must be positive and --lr-step at least 1")
         if self.iterations is None and self.epochs <= 0:
@@ -134,6 +140,7 @@ def train_seg(dataset, out: str | Path, config: TrainConfig, init_weights: str |
         start, losses, opt_state = ck.iteration, ck.losses, ck.optimizer
     elif init_weights is not None:
         net.backbone.load_pretrained(init_weights)
+    net.roi_heads.mask_rois_per_image = config.mask_rois_per_image
     net.to(device).train()
     last = {id(p) for p in net.last_layers()}
     groups = [{"params": [p for p in net.parameters() if id(p) not in last], "mult": 1.0},
