@@ -45,3 +45,19 @@ $F eval $LMO --estimator pipeline --tier full --workers 2 --option library=$D/lm
 $F eval $LMO --estimator pipeline --tier full --workers 2 --option library=$D/lmo.npz --option proposals=cnn \
    --option proposal_masks=cnn --out $D/cnn_eval/lmo_full_cnn_mask_held
 $F eval $D/synth_lmo --estimator pipeline --tier full --workers 2 --option library=$D/lmo_full.npz --option proposals=cnn --out $D/cnn_eval/syn_full_cnn
+
+# Stop 42 (not shipped; docs/measurements.md "Fewer mask RoIs per step"): the shipped recipe with the
+# mask branch on 8 positive RoIs per image and the lr step at 2450, at lr 0.0003 and 0.0006 side by
+# side; each kept checkpoint scored like the shipped one (results/cnn/cap8_runs_stop42.md).
+if [ "${CNN_STOP42:-0}" = 1 ]; then
+  CAP="--optimizer adamw --warmup 200 --weight-decay 0.01 --last-layer-lr-mult 1 --min-side-px 384 --max-side-px 512 --threads 1 --mask-rois-per-image 8 --iterations 3000 --lr-step 2450 --keep-every 500"
+  $F train-seg $D/cnn_train --out $D/cnn_runs/deconv_cap8.pt --variant deconv --backbone resnet18 --lr 0.0003 --time-budget-min 110 $CAP &
+  $F train-seg $D/cnn_train --out $D/cnn_runs/deconv_cap8_lr6.pt --variant deconv --backbone resnet18 --lr 0.0006 --time-budget-min 105 $CAP
+  wait
+  for ck in $D/cnn_runs/deconv_cap8*.pt; do
+    $F eval-seg $D/synth_lmo --weights $ck --out ${ck%.pt}_synth.json
+    $F eval-seg $LMO --weights $ck --out ${ck%.pt}_real.json
+  done
+  $F eval $LMO --estimator pipeline --tier full --workers 2 --option library=$D/lmo.npz --option proposals=cnn \
+     --option weights=$D/cnn_runs/deconv_cap8.pt --out $D/cnn_eval/lmo_full_cnn_cap8
+fi
