@@ -203,9 +203,6 @@ class SegRoIHeads(RoIHeads):
     def has_mask(self) -> bool:
         return False  # the mask branch runs in forward below, not in torchvision's
 
-    def _has_mask_branch(self) -> bool:
-        return self.mask_roi_pool is not None and self.mask_head is not None and self.mask_predictor is not None
-
     def select_training_samples(self, proposals, targets):
         sampled = super().select_training_samples(proposals, targets)
         self._sampled = sampled  # (proposals, matched indices, labels, regression targets)
@@ -213,15 +210,15 @@ class SegRoIHeads(RoIHeads):
 
     def forward(self, features, proposals, image_shapes, targets=None):
         result, losses = super().forward(features, proposals, image_shapes, targets)
-        if not self._has_mask_branch():
+        if not super().has_mask():  # torchvision's test: are the mask modules there?
             return result, losses
         if self.training:
             props, matched, labels, _ = self._sampled
             del self._sampled
             mask_props, pos_matched = [], []
+            cap = self.mask_rois_per_image
             for p, m, lab in zip(props, matched, labels):
                 pos = torch.where(lab > 0)[0]
-                cap = self.mask_rois_per_image
                 if cap is not None and len(pos) > cap:
                     pos = pos[torch.randperm(len(pos), device=pos.device)[:cap]]
                 mask_props.append(p[pos])
