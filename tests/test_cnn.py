@@ -248,6 +248,27 @@ def test_resumed_training_equals_uninterrupted(tiny_bop, tmp_path, optimizer):
         TrainConfig(optimizer="adam")
 
 
+def test_fine_tuning_starts_from_the_given_network(tiny_bop, tmp_path):
+    ds = BopSegDataset(tiny_bop, "train")
+    cfg = dict(variant="vkn-hole", backbone="resnet18", optimizer="adamw", threads=1, checkpoint_every=10, **SMALL)
+    base = train_seg(ds, tmp_path / "base.pt", TrainConfig(iterations=3, lr=0.0005, **cfg))
+    fresh = train_seg(ds, tmp_path / "fresh.pt", TrainConfig(iterations=1, lr=1e-12, weight_decay=0.0, **cfg))
+    tuned = train_seg(ds, tmp_path / "tuned.pt", TrainConfig(iterations=1, lr=1e-12, weight_decay=0.0,
+                                                             from_weights=str(tmp_path / "base.pt"), **cfg))
+    assert tuned.iteration == 1 and tuned.train_config["from_weights"] == str(tmp_path / "base.pt")
+    floats = [k for k, v in base.state_dict.items() if v.is_floating_point() and "running" not in k and "num_batches" not in k]
+    # With a vanishing lr one step leaves the weights where they started: the given network's.
+    assert all(torch.allclose(tuned.state_dict[k], base.state_dict[k], atol=1e-6) for k in floats)
+    assert not all(torch.allclose(fresh.state_dict[k], base.state_dict[k], atol=1e-6) for k in floats)
+    with pytest.raises(FineposeError, match="not a deconv/resnet18 one"):
+        train_seg(ds, tmp_path / "x.pt", TrainConfig(iterations=1, from_weights=str(tmp_path / "base.pt"), **{**cfg, "variant": "deconv"}))
+    with pytest.raises(FineposeError, match="exclude each other"):
+        train_seg(ds, tmp_path / "y.pt", TrainConfig(iterations=1, from_weights=str(tmp_path / "base.pt"), **cfg),
+                  init_weights=tmp_path / "base.pt")
+    with pytest.raises(FineposeError, match="no such weights file"):
+        train_seg(ds, tmp_path / "z.pt", TrainConfig(iterations=1, from_weights=str(tmp_path / "missing.pt"), **cfg))
+
+
 def test_training_fits_one_image(tiny_bop, tmp_path):
     """A few dozen steps on a single image drive the loss down and find its objects' pixels."""
     ds = BopSegDataset(tiny_bop, "train", scene_ids=[1])

@@ -424,6 +424,11 @@ def synth_cmd(
     images_per_scene: int = typer.Option(5, "--images-per-scene", help="Camera views per scene."),
     objects: str = typer.Option("3-6", "--objects", help="Annotated objects per scene, MIN-MAX."),
     distractors: str = typer.Option("1-4", "--distractors", help="Unannotated distractor shapes per scene, MIN-MAX."),
+    distractor_models: Optional[Path] = typer.Option(
+        None, "--distractor-models",
+        help="Mesh folder, BOP models folder or one mesh: other objects that stand in for half the distractor shapes, "
+             "unannotated (clutter for training a detector)."),
+    distractor_scale: float = typer.Option(1.0, "--distractor-scale", help="--scale of the distractor models."),
     scale: float = typer.Option(1.0, "--scale", help="Multiply mesh coordinates by this to get mm (1000 for metres)."),
     width: int = typer.Option(640, "--width", help="Image width, px."),
     height: int = typer.Option(480, "--height", help="Image height, px."),
@@ -447,6 +452,7 @@ def synth_cmd(
         distractors=_parse_range(distractors, "--distractors"), width=width, height=height, seed=seed, split=split, rest=rest,
     )
     ms = load_models(models, scale=scale)
+    clutter = list(load_models(distractor_models, scale=distractor_scale).values()) if distractor_models is not None else []
     with _progress() as prog:
         bare = [k for k, m in ms.items() if detect_symmetries and not isinstance(m, ArticulatedModel) and not m.has_symmetry]
         task = prog.add_task("symmetries", total=len(bare))
@@ -454,7 +460,7 @@ def synth_cmd(
             ms[k] = with_detected_symmetries(ms[k])
             prog.advance(task)
         task = prog.add_task("synth", total=scenes * images_per_scene)
-        generate(ms, out, cfg, default_renderer(), on_image=lambda: prog.advance(task))
+        generate(ms, out, cfg, default_renderer(), on_image=lambda: prog.advance(task), distractor_models=clutter)
     out_console.print(f"wrote {out}: {len(ms)} models, {scenes} scenes x {images_per_scene} images")
 
 
@@ -667,6 +673,9 @@ def train_seg_cmd(
     threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads for torch."),
     seed: int = typer.Option(0, "--seed", help="Seed of the weights, sample order and augmentation."),
     init_weights: Optional[Path] = typer.Option(None, "--init-weights", help="Backbone weights from a local torchvision state dict."),
+    from_weights: Optional[Path] = typer.Option(
+        None, "--from-weights",
+        help="Start from this finepose network (the same variant, backbone and classes; e.g. the shipped one) and fine-tune it."),
     time_budget_min: Optional[float] = typer.Option(None, "--time-budget-min", help="Stop (resumable) after this many minutes."),
     keep_every: Optional[int] = typer.Option(None, "--keep-every", help="Also keep <out>.itNNNNN.pt every this many iterations."),
     restart: bool = typer.Option(False, "--restart", help="Start afresh even if --out holds an unfinished checkpoint."),
@@ -683,7 +692,8 @@ def train_seg_cmd(
                       last_layer_lr_mult=last_layer_lr_mult, epochs=epochs, iterations=iterations, batch_size=batch_size,
                       rois_per_image=rois_per_image, lr=lr, lr_step=lr_step, warmup=warmup, min_side_px=min_side_px,
                       max_side_px=max_side_px, hflip=hflip, seed=seed, device=device, threads=threads,
-                      time_budget_min=time_budget_min, keep_every=keep_every, mask_rois_per_image=mask_rois_per_image)
+                      time_budget_min=time_budget_min, keep_every=keep_every, mask_rois_per_image=mask_rois_per_image,
+                      from_weights=str(from_weights) if from_weights is not None else None)
     ds = open_dataset(dataset, split, require_masks=True)
     t0 = time.perf_counter()
     with _progress() as prog:

@@ -38,6 +38,9 @@ class TrainConfig:
         mask_rois_per_image: the mask branch trains on at most this many of an image's positive
             RoIs, drawn at random (None: all, up to a quarter of ``rois_per_image``; see
             :class:`~finepose.cnn.nets.SegRoIHeads`).
+        from_weights: start from the whole network of this finepose checkpoint or weights file
+            (the same variant, backbone and classes) instead of random weights: fine-tuning, e.g.
+            the shipped network on scenes of one's own; the schedule starts at iteration 0.
     """
 
     variant: str = "deconv"
@@ -65,6 +68,7 @@ class TrainConfig:
     keep_every: int | None = None
     time_budget_min: float | None = None
     mask_rois_per_image: int | None = None
+    from_weights: str | None = None
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.rois_per_image < 1:
@@ -138,6 +142,14 @@ def train_seg(dataset, out: str | Path, config: TrainConfig, init_weights: str |
                                 "resume with the same optimizer or pass --restart")
         load_state(net, ck, out)
         start, losses, opt_state = ck.iteration, ck.losses, ck.optimizer
+    elif config.from_weights is not None:
+        if init_weights is not None:
+            raise FineposeError("--from-weights and --init-weights exclude each other: the first holds the backbone too")
+        ck = load_checkpoint(config.from_weights)
+        if (ck.spec.variant, ck.spec.backbone, ck.spec.class_names) != (spec.variant, spec.backbone, spec.class_names):
+            raise FineposeError(f"{config.from_weights}: holds a {ck.spec.variant}/{ck.spec.backbone} network for classes "
+                                f"{ck.spec.class_names}, not a {spec.variant}/{spec.backbone} one for {spec.class_names}")
+        load_state(net, ck, config.from_weights)
     elif init_weights is not None:
         net.backbone.load_pretrained(init_weights)
     net.roi_heads.mask_rois_per_image = config.mask_rois_per_image

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -232,17 +232,26 @@ def generate(
     config: SynthConfig,
     renderer: Renderer,
     on_image: Callable[[], None] | None = None,
+    distractor_models: Sequence[ObjectModel] = (),
 ) -> Path:
     """Write a BOP dataset of synthetic tabletop scenes to ``out_dir`` and return its path.
+
+    ``distractor_models``: meshes (mm) that may stand in for the distractor shapes, unannotated:
+    each distractor is one of them, drawn at random, half of the time (models without colour get a
+    random plain colour). Real clutter — other household objects — teaches a detector more than
+    boxes and cones do; without them the output is the same as before the option.
 
     The folder appears only when complete (it is written beside the target and moved in place)."""
     if not models:
         raise FineposeError("no models to place")
+    from finepose.models.articulated import ArticulatedModel
+
+    if any(isinstance(m, ArticulatedModel) for m in distractor_models):
+        raise FineposeError("distractor models must be rigid meshes, not articulated (URDF) models")
+    clutter = [(m, resting_poses(m, 3)) for m in distractor_models]
     out_dir = Path(out_dir)
     camera = config.camera()
     photos = _photos()
-    from finepose.models.articulated import ArticulatedModel
-
     # Articulated objects rest in poses of their sampled configuration, found per instance.
     stables = {k: resting_poses(m, upright=config.rest == "upright") for k, m in models.items() if not isinstance(m, ArticulatedModel)}
     ids = sorted(models)
@@ -251,11 +260,13 @@ def generate(
         save_bop_models(dict(models), tmp / "models")
         write_json(tmp / "camera.json", {**{k: v for k, v in camera.to_dict().items() if k != "cam_K"}, "depth_scale": DEPTH_SCALE})
         for scene_id in range(1, config.scenes + 1):
-            _write_scene(scene_id, tmp / config.split / f"{scene_id:06d}", models, ids, stables, photos, camera, config, renderer, on_image)
+            _write_scene(scene_id, tmp / config.split / f"{scene_id:06d}", models, ids, stables, photos, camera, config, renderer,
+                         on_image, clutter)
     return out_dir
 
 
-def _write_scene(scene_id, scene_dir: Path, models, ids, stables, photos, camera, cfg: SynthConfig, renderer, on_image) -> None:
+def _write_scene(scene_id, scene_dir: Path, models, ids, stables, photos, camera, cfg: SynthConfig, renderer, on_image,
+                 clutter=()) -> None:
     import cv2
 
     rng = np.random.default_rng([cfg.seed, scene_id])
@@ -282,10 +293,17 @@ def _write_scene(scene_id, scene_dir: Path, models, ids, stables, photos, camera
     if not placed:
         raise FineposeError(f"scene {scene_id}: no object could be placed on the table")
     for _ in range(int(rng.integers(cfg.distractors[0], cfg.distractors[1] + 1))):
-        d = _distractor(rng)
-        pose = _place(rng, fp, resting_poses(d, 3), radius * 1.3)
+        reach = radius * 1.3
+        if clutter and rng.uniform() < 0.5:  # drawn only with distractor models: the output is unchanged without
+            d, stable = clutter[int(rng.integers(len(clutter)))]
+            reach += d.diameter_mm / 2  # a large one finds room around the packed objects
+        else:
+            d = _distractor(rng)
+            stable = resting_poses(d, 3)
+        pose = _place(rng, fp, stable, reach)
         if pose is not None:
-            placed.append(_Placed(d, pose, tuple(rng.uniform(0.1, 0.95, 3)), False))
+            color = tuple(rng.uniform(0.1, 0.95, 3))
+            placed.append(_Placed(d, pose, None if d.has_color else color, False))
     table = _quad_model(6000.0, _texture(rng, photos), float(rng.uniform(4, 14)), "table")
     background = cv2.resize(_texture(rng, photos), (camera.width, camera.height), interpolation=cv2.INTER_LINEAR)
     centre = np.mean([p.world.t[:2] for p in placed if p.annotated], axis=0)
