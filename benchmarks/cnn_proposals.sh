@@ -61,3 +61,19 @@ if [ "${CNN_STOP42:-0}" = 1 ]; then
   $F eval $LMO --estimator pipeline --tier full --workers 2 --option library=$D/lmo.npz --option proposals=cnn \
      --option weights=$D/cnn_runs/deconv_cap8.pt --out $D/cnn_eval/lmo_full_cnn_cap8
 fi
+
+# Stop 43 (not shipped): the shipped network fine-tuned on new cluttered scenes, and on its own training scenes again.
+if [ "${CNN_STOP43:-0}" = 1 ]; then
+  $F synth --models $LMO/models --out $D/clutter_train --scenes 240 --images-per-scene 5 --split train --seed 11 \
+     --distractors 3-10 --distractor-models ${YCB:-../shared/data/ycb} --distractor-scale 1000
+  FT="--variant deconv --backbone resnet18 --from-weights src/finepose/cnn/weights/lmo_deconv_resnet18.pt --iterations 600 --optimizer adamw --lr 0.0001 --warmup 50 --lr-step 450 --weight-decay 0.01 --last-layer-lr-mult 1 --min-side-px 384 --max-side-px 512 --threads 1 --mask-rois-per-image 8 --keep-every 300"
+  $F train-seg $D/clutter_train --out $D/cnn_runs/ft_clutter.pt $FT &
+  $F train-seg $D/cnn_train --out $D/cnn_runs/ft_clean.pt $FT
+  wait
+  for ck in $D/cnn_runs/ft_clutter*.pt $D/cnn_runs/ft_clean*.pt; do
+    $F eval-seg $D/synth_lmo --weights $ck --out ${ck%.pt}_synth.json
+    $F eval-seg $LMO --weights $ck --out ${ck%.pt}_real.json
+  done
+  $F eval $LMO --estimator pipeline --tier full --workers 2 --option library=$D/lmo.npz --option proposals=cnn \
+     --option weights=$D/cnn_runs/ft_clutter.pt --out $D/cnn_eval/lmo_full_cnn_ft_clutter
+fi
