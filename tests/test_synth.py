@@ -117,3 +117,9 @@ def test_distractor_models_stand_in_for_the_shapes_unannotated(tmp_path, small_m
     ds = BopDataset(out)
     assert sorted(ds.load_models()) == sorted(small_models)  # the post is not one of the dataset's models
     assert all(g.obj_id in small_models for im in ds.images() for g in im.gt)
+    tiny = model_from_trimesh(trimesh.creation.box(extents=(0.2, 0.2, 0.2)), obj_id=98, name="metres")
+    with pytest.raises(FineposeError, match="distractor model metres: 0.346 mm across; wrong --distractor-scale"):
+        generate(small_models, tmp_path / "tiny", cfg, renderer, distractor_models=[tiny])
+    assert not (tmp_path / "tiny").exists()
+    with pytest.raises(FineposeError, match="is the same mesh as one of the annotated models"):
+        generate(small_models, tmp_path / "same", cfg, renderer, distractor_models=[small_models[1]])

@@ -248,6 +248,16 @@ def generate(
 
     if any(isinstance(m, ArticulatedModel) for m in distractor_models):
         raise FineposeError("distractor models must be rigid meshes, not articulated (URDF) models")
+    def shape_key(m: ObjectModel) -> tuple:  # the same mesh, whatever its file is called (BOP names repeat across sets)
+        return len(m.vertices), round(float(m.diameter_mm), 3)
+
+    annotated = {shape_key(m) for m in models.values() if not isinstance(m, ArticulatedModel)}
+    for m in distractor_models:
+        if shape_key(m) in annotated:  # the object unannotated in some images would teach a detector to miss it
+            raise FineposeError(f"distractor model {m.name} is the same mesh as one of the annotated models")
+        if m.diameter_mm < 5.0:  # metre meshes read at scale 1: a fifth of a millimetre, never seen
+            raise FineposeError(f"distractor model {m.name}: {m.diameter_mm:.3g} mm across; wrong --distractor-scale "
+                                "(1000 for meshes in metres)?")
     clutter = [(m, resting_poses(m, 3)) for m in distractor_models]
     out_dir = Path(out_dir)
     camera = config.camera()
