@@ -248,12 +248,9 @@ def generate(
 
     if any(isinstance(m, ArticulatedModel) for m in distractor_models):
         raise FineposeError("distractor models must be rigid meshes, not articulated (URDF) models")
-    def shape_key(m: ObjectModel) -> tuple:  # the same mesh, whatever its file is called (BOP names repeat across sets)
-        return len(m.vertices), round(float(m.diameter_mm), 3)
-
-    annotated = {shape_key(m) for m in models.values() if not isinstance(m, ArticulatedModel)}
+    annotated = {_mesh_key(m) for m in models.values() if not isinstance(m, ArticulatedModel)}
     for m in distractor_models:
-        if shape_key(m) in annotated:  # the object unannotated in some images would teach a detector to miss it
+        if _mesh_key(m) in annotated:  # the object unannotated in some images would teach a detector to miss it
             raise FineposeError(f"distractor model {m.name} is the same mesh as one of the annotated models")
         if m.diameter_mm < 5.0:  # metre meshes read at scale 1: a fifth of a millimetre, never seen
             raise FineposeError(f"distractor model {m.name}: {m.diameter_mm:.3g} mm across; wrong --distractor-scale "
@@ -273,6 +270,11 @@ def generate(
             _write_scene(scene_id, tmp / config.split / f"{scene_id:06d}", models, ids, stables, photos, camera, config, renderer,
                          on_image, clutter)
     return out_dir
+
+
+def _mesh_key(m: ObjectModel) -> tuple[int, float]:
+    """What tells two meshes apart whatever their files are called (BOP names repeat across sets)."""
+    return len(m.vertices), round(float(m.diameter_mm), 3)
 
 
 def _write_scene(scene_id, scene_dir: Path, models, ids, stables, photos, camera, cfg: SynthConfig, renderer, on_image,
