@@ -76,4 +76,16 @@ if [ "${CNN_STOP43:-0}" = 1 ]; then
   done
   $F eval $LMO --estimator pipeline --tier full --workers 2 --option library=$D/lmo.npz --option proposals=cnn \
      --option weights=$D/cnn_runs/ft_clutter.pt --out $D/cnn_eval/lmo_full_cnn_ft_clutter
+  # The second step: 480 iterations on further new cluttered scenes (the budget's last 0.18 CPU-hours).
+  $F synth --models $LMO/models --out $D/clutter_train2 --scenes 240 --images-per-scene 5 --split train --seed 12 \
+     --distractors 3-10 --distractor-models ${YCB:-../shared/data/ycb} --distractor-scale 1000
+  $F train-seg $D/clutter_train2 --out $D/cnn_runs/ft_clutter2.pt --variant deconv --backbone resnet18 \
+     --from-weights $D/cnn_runs/ft_clutter.pt --iterations 480 --optimizer adamw --lr 0.00003 --warmup 0 --lr-step 100000 \
+     --weight-decay 0.01 --last-layer-lr-mult 1 --min-side-px 384 --max-side-px 512 --threads 1 --mask-rois-per-image 8
+  $F eval-seg $D/synth_lmo --weights $D/cnn_runs/ft_clutter2.pt --out $D/cnn_runs/ft_clutter2_synth.json
+  $F eval-seg $LMO --weights $D/cnn_runs/ft_clutter2.pt --out $D/cnn_runs/ft_clutter2_real.json
+  for P in cnn cnn+classical; do
+    $F eval $LMO --estimator pipeline --tier full --workers 2 --option library=$D/lmo.npz --option proposals=$P \
+       --option weights=$D/cnn_runs/ft_clutter2.pt --out $D/cnn_eval/lmo_full_${P/+/_}_ft_clutter2
+  done
 fi
