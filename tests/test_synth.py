@@ -90,16 +90,17 @@ def test_bad_config():
 
 def _tallest_world_point_mm(root) -> float:
     """The highest scene point above the table (world z, mm) seen in any image of a dataset."""
+    from finepose.geometry import Pose
+    from finepose.geometry.projection import backproject
+
     top = -np.inf
     for im in BopDataset(root).images():
         sc = json.loads((im.scene_dir / "scene_camera.json").read_text())[str(im.im_id)]
-        R, t = np.array(sc["cam_R_w2c"]).reshape(3, 3), np.array(sc["cam_t_w2c"])
+        world_to_cam = Pose(np.array(sc["cam_R_w2c"]).reshape(3, 3), np.array(sc["cam_t_w2c"]))
         d = im.read_depth()
         v, u = np.nonzero(d > 0)
-        z = d[v, u]
-        K = im.camera.K
-        cam = np.column_stack([(u + 0.5 - K[0, 2]) * z / K[0, 0], (v + 0.5 - K[1, 2]) * z / K[1, 1], z])
-        top = max(top, float(((cam - t) @ R)[:, 2].max()))
+        cam = backproject(np.column_stack([u + 0.5, v + 0.5]), d[v, u], im.camera.K)
+        top = max(top, float(world_to_cam.inverse().apply(cam)[:, 2].max()))
     return top
 
 
@@ -109,13 +110,13 @@ def test_distractor_models_stand_in_for_the_shapes_unannotated(tmp_path, small_m
     from conftest import model_from_trimesh
 
     # A 160 mm cube: in any resting pose taller than these annotated objects and the shapes (at most 110 mm).
-    post = model_from_trimesh(trimesh.creation.box(extents=(160.0, 160.0, 160.0)), obj_id=99, name="cube")
+    cube = model_from_trimesh(trimesh.creation.box(extents=(160.0, 160.0, 160.0)), obj_id=99, name="cube")
     cfg = SynthConfig(scenes=1, images_per_scene=3, objects=(3, 4), distractors=(6, 6), seed=7)
-    out = generate(small_models, tmp_path / "clutter", cfg, renderer, distractor_models=[post])
+    out = generate(small_models, tmp_path / "clutter", cfg, renderer, distractor_models=[cube])
     assert _tallest_world_point_mm(out) > 140.0
     assert _tallest_world_point_mm(synth_root) < 140.0
     ds = BopDataset(out)
-    assert sorted(ds.load_models()) == sorted(small_models)  # the post is not one of the dataset's models
+    assert sorted(ds.load_models()) == sorted(small_models)  # the cube is not one of the dataset's models
     assert all(g.obj_id in small_models for im in ds.images() for g in im.gt)
     tiny = model_from_trimesh(trimesh.creation.box(extents=(0.2, 0.2, 0.2)), obj_id=98, name="metres")
     with pytest.raises(FineposeError, match="distractor model metres: 0.346 mm across; wrong --distractor-scale"):

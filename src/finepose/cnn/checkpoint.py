@@ -34,6 +34,11 @@ class NetSpec:
         return SegNet(self.variant, self.backbone, len(self.class_names), min_side_px=self.min_side_px,
                       max_side_px=self.max_side_px, rois_per_image=self.rois_per_image)
 
+    def same_network(self, other: "NetSpec") -> bool:
+        """Whether weights of ``other`` fit this network (variant, backbone and classes; the input
+        scale and RoI count may differ)."""
+        return (self.variant, self.backbone, self.class_names) == (other.variant, other.backbone, other.class_names)
+
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
 

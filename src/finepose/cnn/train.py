@@ -133,7 +133,7 @@ def train_seg(dataset, out: str | Path, config: TrainConfig, init_weights: str |
     start, losses, opt_state = 0, [], None
     if out.exists() and not restart:
         ck = load_checkpoint(out)
-        if (ck.spec.variant, ck.spec.backbone, ck.spec.class_names) != (spec.variant, spec.backbone, spec.class_names):
+        if not ck.spec.same_network(spec):
             raise FineposeError(f"{out}: holds a {ck.spec.variant}/{ck.spec.backbone} network for classes "
                                 f"{ck.spec.class_names}, not this run's; pass --restart to replace it")
         was = ck.train_config.get("optimizer", "sgd")  # checkpoints from before the option were all SGD
@@ -146,7 +146,7 @@ def train_seg(dataset, out: str | Path, config: TrainConfig, init_weights: str |
         if init_weights is not None:
             raise FineposeError("--from-weights and --init-weights exclude each other: the first holds the backbone too")
         ck = load_checkpoint(config.from_weights)
-        if (ck.spec.variant, ck.spec.backbone, ck.spec.class_names) != (spec.variant, spec.backbone, spec.class_names):
+        if not ck.spec.same_network(spec):
             raise FineposeError(f"{config.from_weights}: holds a {ck.spec.variant}/{ck.spec.backbone} network for classes "
                                 f"{ck.spec.class_names}, not a {spec.variant}/{spec.backbone} one for {spec.class_names}")
         load_state(net, ck, config.from_weights)

@@ -314,7 +314,7 @@ def _write_scene(scene_id, scene_dir: Path, models, ids, stables, photos, camera
             stable = resting_poses(d, 3)
         pose = _place(rng, fp, stable, reach)
         if pose is not None:
-            color = tuple(rng.uniform(0.1, 0.95, 3))
+            color = tuple(rng.uniform(0.1, 0.95, 3))  # drawn for coloured meshes too: the same draws either way
             placed.append(_Placed(d, pose, None if d.has_color else color, False))
     table = _quad_model(6000.0, _texture(rng, photos), float(rng.uniform(4, 14)), "table")
     background = cv2.resize(_texture(rng, photos), (camera.width, camera.height), interpolation=cv2.INTER_LINEAR)
