@@ -32,6 +32,22 @@ def _mask(renderer, camera, model, pose):
     return renderer.render_mask(camera, model, pose)
 
 
+def _behind_a_bar(renderer, camera, model, seed: int, half_width_px: int):
+    """A random view of ``model`` 600 mm away in the image centre, its colour render, a vertical
+    bar in front of it (conftest's ``bar_in_front``) and a start 15 deg / 0.1 / 0.05 off, all
+    drawn from ``seed``: (truth, render, bar, start)."""
+    from tests.conftest import bar_in_front
+
+    from finepose.evaluate.bench import perturb_pose
+
+    rng = np.random.default_rng(seed)
+    vp = Viewpoint(float(rng.uniform(0, 360)), float(rng.uniform(-30, 80)), float(rng.uniform(-30, 30)), 600.0)
+    truth = viewpoint_to_pose(vp, ray=camera.pixel_rays([[320.0, 240.0]])[0])
+    res = renderer.render(camera, [(model, truth)], rgb=True)
+    bar = bar_in_front(res.mask > 0, rng, half_width_px)
+    return truth, res, bar, perturb_pose(truth, model.diameter_mm, rng, 15.0, 0.1, 0.05)
+
+
 def test_procrustes_normalise():
     pts = np.random.default_rng(0).normal(size=(50, 2)) * 7 + [100, 40]
     n, c, s = procrustes_normalise(pts)
@@ -367,11 +383,63 @@ def test_refine_lets_the_model_pass_under_known_occluders(renderer, camera, lmo_
     start = _turned(truth, 8.0)
     pts = duck.eval_points()
     told = refine(scene.rgb, camera, duck, start, mask=visible, occluders=occluder, renderer=renderer)
-    untold = refine(scene.rgb, camera, duck, start, mask=visible, renderer=renderer)
+    untold = refine(scene.rgb, camera, duck, start, mask=visible, renderer=renderer, junction_check=False)
     assert M.mspd(told.pose, truth, pts, camera.K) < 2.0
     assert M.mspd(untold.pose, truth, pts, camera.K) > 5.0
     bad = refine(scene.rgb, camera, duck, start, mask=visible, occluders=occluder[:100], renderer=renderer)
     assert not bad.ok and "occluders" in bad.failed
+
+
+def test_junction_stretches_find_an_occluders_edge_running_on():
+    """A box cut by a bar in front of it, taller than the box: the bar's edge runs on past the
+    corners where the box's top and bottom end on it (T-junctions), so the stretch along it is
+    flagged and the band beside it, outside the mask, is where the box may go on. The same mask
+    with nothing beside it in the image has corners where every edge turns: nothing flagged."""
+    from finepose.fine.evidence import EdgeMap, junction_occluders, junction_stretches
+
+    image = np.full((200, 220, 3), 100, np.uint8)
+    box = np.zeros((200, 220), bool)
+    box[60:140, 40:130] = True
+    bar = np.zeros_like(box)
+    bar[30:175, 100:160] = True
+    image[box] = (200, 180, 60)
+    image[bar] = (30, 60, 160)
+    visible = box & ~bar
+    edges = EdgeMap(image)
+    points, flags = junction_stretches(visible, edges)
+    assert len(points) == len(flags) and flags.any()
+    np.testing.assert_allclose(points[flags, 0], 99.5)  # the cut, along the bar's left edge
+    assert points[flags, 1].min() < 64 and points[flags, 1].max() > 136
+    band = junction_occluders(visible, edges)
+    assert not (band & visible).any()
+    ys, xs = np.nonzero(band)
+    assert abs(xs.max() - (99 + 0.3 * np.sqrt(visible.sum()))) <= 1.5
+    left = xs < 100  # round the stretch's ends only, above and below the box
+    assert ((ys[left] < 60) | (ys[left] >= 140)).all() and (~left).sum() > 3 * left.sum()
+    alone = np.full_like(image, 100)
+    alone[visible] = (200, 180, 60)
+    assert not junction_stretches(visible, EdgeMap(alone))[1].any()
+    assert junction_occluders(visible, EdgeMap(alone)) is None
+
+
+def test_refine_finds_an_occluder_nobody_segmented_by_its_junctions(renderer, camera, lmo_models):
+    """The duck behind a blue bar that runs on above and below it, its mask given but not the
+    bar's: the cut along the bar ends in T-junctions, so a second run lets the model pass under
+    a band there, and its pose, whose shading one light explains far better, is kept — the fit
+    the cut misled is 30 px off, the kept one within a pixel, as if told of the bar."""
+    duck = lmo_models[9]
+    pts = duck.eval_points()
+    truth, res, bar, start = _behind_a_bar(renderer, camera, duck, 1, 10)
+    full = res.mask > 0
+    image = np.where(full[..., None], res.rgb, np.uint8(150))
+    image[bar] = (40, 90, 200)
+    misled = refine(image, camera, duck, start, mask=full & ~bar, renderer=renderer, junction_check=False)
+    found = refine(image, camera, duck, start, mask=full & ~bar, renderer=renderer)
+    told = refine(image, camera, duck, start, mask=full & ~bar, occluders=bar, renderer=renderer)
+    assert "junction" not in misled.extra and M.mspd(misled.pose, truth, pts, camera.K) > 10.0
+    junction = found.extra["junction"]
+    assert junction["kept"] and junction["residual_after"] < 0.5 * junction["residual_before"]
+    assert M.mspd(found.pose, truth, pts, camera.K) < 1.0 and M.mspd(told.pose, truth, pts, camera.K) < 1.0
 
 
 def test_orientation_agreement_on_a_step_edge():
@@ -605,22 +673,13 @@ def test_unfaded_finish_takes_the_last_degree_and_waits_for_a_close_fit(renderer
     something in front); the unfaded finish (default ``unfaded_finish_iterations``), run only once
     the silhouette covers the mask closely, weighs both sides alike and takes it to the truth. A
     fit that covers the mask poorly is left as it is."""
-    from tests.conftest import bar_in_front
-
-    from finepose.evaluate.bench import perturb_pose
-
     ape = lmo_models[1]
     pts = ape.eval_points()
-    rng = np.random.default_rng(9)
-    vp = Viewpoint(float(rng.uniform(0, 360)), float(rng.uniform(-30, 80)), float(rng.uniform(-30, 30)), 600.0)
-    truth = viewpoint_to_pose(vp, ray=camera.pixel_rays([[320.0, 240.0]])[0])
-    res = renderer.render(camera, [(ape, truth)], rgb=True)
+    truth, res, bar, start = _behind_a_bar(renderer, camera, ape, 9, 8)
     full = res.mask > 0
-    bar = bar_in_front(full, rng, 8)
-    start = perturb_pose(truth, ape.diameter_mm, rng, 15.0, 0.1, 0.05)
-    # (The shading finish, which alone would take it there too, is left out.)
+    # (The shading finish and the T-junction check, which alone would take it there too, are left out.)
     fits = {n: refine(res.rgb, camera, ape, start, mask=full & ~bar, occluders=bar, renderer=renderer, unfaded_finish_iterations=n,
-                      shading_finish_deg=()) for n in (0, 10)}
+                      shading_finish_deg=(), junction_check=False) for n in (0, 10)}
     assert M.rotation_error_deg(fits[0].pose.R, truth.R) > 1.0 and M.mspd(fits[0].pose, truth, pts, camera.K) > 0.8
     assert M.rotation_error_deg(fits[10].pose.R, truth.R) < 0.4 and M.mspd(fits[10].pose, truth, pts, camera.K) < 0.4
     finish = fits[10].extra["unfaded_finish"]

@@ -436,6 +436,105 @@ class EdgeMap:
         return float(hit.mean())
 
 
+def junction_stretches(mask: np.ndarray, edges: EdgeMap, corner_span_px: int = 4, corner_deg: float = 35.0,
+                       fit_px: int = 14, extend_px: int = 14, clear_px: float = 2.5, min_support: float = 0.6,
+                       min_run_px: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """Stretches of a mask's outline that end in a T-junction: at a corner of the outline an image
+    edge runs on past it, continuing the stretch's own course (its last ``fit_px`` boundary pixels,
+    extrapolated as a parabola), out where the mask is not — the mark of something in front whose
+    outline cut the object's off there (an occluder nobody segmented); the object's own outline
+    turns at its corners and the edge ends with it.
+
+    Args:
+        mask: (H, W) bool, the object's visible mask (its largest region's outer boundary is used).
+        edges: the image's :class:`EdgeMap` (covering the mask and a margin around it).
+        corner_span_px, corner_deg: a corner turns the outline by at least ``corner_deg`` between
+            the chords ``corner_span_px`` boundary pixels before and after it (local maxima).
+        fit_px, extend_px: boundary pixels fitted on each side of a corner, pixels extrapolated
+            past it.
+        clear_px: only extrapolated points at least this far from the mask count (along a smooth
+            curve the tangent stays near the outline's own edge for a while).
+        min_support: share of those points an image edge must back (within 1.5 px, its normal
+            within 25 deg of the extrapolated course's): :meth:`EdgeMap.support`.
+        min_run_px: shorter stretches are left alone.
+
+    Returns:
+        ``(points, flags)``: the outline's boundary pixel centres (N, 2) px and (N,) bool, True on
+        the stretches (each from its junction corner to the neighbouring corner).
+    """
+    import cv2
+    from scipy.ndimage import maximum_filter1d
+
+    outer, _, _ = mask_boundaries(mask)
+    pts = outer.astype(np.float64) + 0.5
+    n = len(pts)
+    flags = np.zeros(n, bool)
+    if n < 4 * fit_px:
+        return pts, flags
+    H, W = mask.shape
+    clear = cv2.distanceTransform(np.where(mask, 0, 255).astype(np.uint8), cv2.DIST_L2, 5)
+    i = np.arange(n)
+    ahead, behind = pts[(i + corner_span_px) % n] - pts, pts - pts[(i - corner_span_px) % n]
+    turn = np.degrees(np.abs(np.arctan2(ahead[:, 0] * behind[:, 1] - ahead[:, 1] * behind[:, 0], (ahead * behind).sum(1))))
+    peak = maximum_filter1d(turn, 4 * corner_span_px + 1, mode="wrap")
+    corners: list[int] = []
+    for c in np.nonzero((turn >= corner_deg) & (turn >= peak))[0]:
+        if not corners or c - corners[-1] > 2 * corner_span_px:
+            corners.append(int(c))
+    if len(corners) >= 2 and corners[-1] - corners[0] > n - 2 * corner_span_px:
+        corners.pop()
+    if len(corners) < 2:
+        return pts, flags
+    s_ext = np.arange(1.0, extend_px + 1.0)
+    for ci, c in enumerate(corners):
+        for side in (-1, 1):  # the stretch before the corner (continued forwards), the one after it (backwards)
+            near = pts[(c + side * np.arange(2, 2 + fit_px)) % n]  # nearest the corner first
+            along = pts[c] - near[-1]
+            length = np.linalg.norm(along)
+            if length < 1e-6:
+                continue
+            d = along / length
+            nrm = np.array([-d[1], d[0]])
+            s, t = (near - pts[c]) @ d, (near - pts[c]) @ nrm
+            a2, a1, a0 = np.linalg.lstsq(np.column_stack([s ** 2, s, np.ones_like(s)]), t, rcond=None)[0]
+            q = pts[c] + s_ext[:, None] * d + (a2 * s_ext ** 2 + a1 * s_ext + a0)[:, None] * nrm
+            course = d[None] + (2 * a2 * s_ext + a1)[:, None] * nrm[None]
+            normals = np.column_stack([-course[:, 1], course[:, 0]]) / np.linalg.norm(course, axis=1, keepdims=True)
+            ij = np.floor(q).astype(int)
+            inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < W) & (ij[:, 1] < H)
+            far = np.zeros(len(q), bool)
+            far[inside] = clear[ij[inside, 1], ij[inside, 0]] >= clear_px
+            if far.sum() < extend_px / 2 or edges.support(q[far], normals[far], 1.5, 25.0) < min_support:
+                continue
+            run = ((corners[(ci + side) % len(corners)] - c) * side) % n
+            if run - 1 >= min_run_px:
+                flags[(c + side * np.arange(1, run)) % n] = True
+    return pts, flags
+
+
+def junction_occluders(mask: np.ndarray, edges: EdgeMap, known: np.ndarray | None = None, width_frac: float = 0.3,
+                       min_width_px: float = 8.0, **stretch_options) -> np.ndarray | None:
+    """(H, W) bool: where something nobody segmented may hide the object — the band outside
+    ``mask`` within ``width_frac`` x sqrt(mask area) (at least ``min_width_px``) of its
+    :func:`junction_stretches`, those in ``known`` (H, W bool: where the outline is flagged
+    hidden already, e.g. :func:`~finepose.render.contour.hidden_region` of the other objects'
+    masks) and on the image border left out; None where the outline has no others. For
+    ``occluders``."""
+    import cv2
+
+    pts, flags = junction_stretches(mask, edges, **stretch_options)
+    flags &= ~border_flags(pts, mask.shape, None, CUT_BORDER_PX)
+    if known is not None:
+        flags &= ~pixel_values(np.asarray(known, bool), pts)
+    if not flags.any():
+        return None
+    seeds = np.zeros(mask.shape, bool)
+    ij = np.floor(pts[flags]).astype(int)
+    seeds[ij[:, 1], ij[:, 0]] = True
+    dist = cv2.distanceTransform(np.where(seeds, 0, 255).astype(np.uint8), cv2.DIST_L2, 5)
+    return (dist <= max(min_width_px, width_frac * np.sqrt(mask.sum()))) & ~mask
+
+
 def lambertian_fit(colours: np.ndarray, normals: np.ndarray, albedo: np.ndarray | None = None) -> np.ndarray:
     """The colours (N, 3) that one light best explains at surface points of camera-frame
     ``normals`` (N, 3) seen as ``colours`` (N, 3): ``albedo * (a + n . L)`` with the ambient ``a``

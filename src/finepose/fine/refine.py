@@ -14,8 +14,8 @@ from finepose.estimate import Estimate
 from finepose.evaluate.metrics import contour_re_rmse
 from finepose.fine.ensemble import FEATURES, SOURCES, ensemble_matches, prosac_inliers, source_matches
 from finepose.fine.evidence import (
-    SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, extra_outline, gather_evidence, lambertian_fit, segment_object,
-    sobel_xy,
+    SEGMENT_METHODS, EdgeMap, Evidence, PhotoImage, box_aligned_pose, extra_outline, gather_evidence, junction_occluders, lambertian_fit,
+    segment_object, sobel_xy,
 )
 from finepose.fine.features import Matches
 from finepose.fine.lm_icp import ImageEvidence, IcpResult, lm_icp
@@ -23,7 +23,7 @@ from finepose.geometry.camera import Camera
 from finepose.geometry.pose import Pose, turns_about_camera_axes
 from finepose.geometry.viewpoint import icosphere_directions
 from finepose.models.object_model import ObjectModel
-from finepose.render.contour import Contour, contour_from_render, join_contours, model_contour, pixel_values, tangent_angles
+from finepose.render.contour import Contour, contour_from_render, hidden_region, join_contours, model_contour, pixel_values, tangent_angles
 from finepose.render.renderer import Renderer, default_renderer
 
 # Weights of the appearance terms when ranking starts (``refine(appearance=True)``), against the fit
@@ -36,6 +36,9 @@ GRADIENT_RANK_WEIGHT = 1.0
 SHADING_FINISH_ITERATIONS = 6
 SHADING_FINISH_GAIN = 0.03
 SHADING_FINISH_IOU_SLACK = 0.01
+# The T-junction check (``refine(junction_check=True)``): the share by which the run with the
+# junctions' occluders must lower the shading residual to replace the first.
+JUNCTION_GAIN = 0.03
 # The shading depth probe (``refine(shading_depth_px=...)``): the same two for its depth refits.
 SHADING_DEPTH_GAIN = 0.03
 SHADING_DEPTH_IOU_SLACK = 0.005
@@ -345,6 +348,35 @@ def _with_source_fallback(call: dict, below: float) -> Estimate:
     return best
 
 
+def _with_junction_occluders(call: dict) -> Estimate:
+    """:func:`refine` (``call``: its arguments, a mask given) and, where the mask's outline has
+    T-junction stretches, again with a band along them among the occluders; the run whose pose
+    leaves the lower shading residual by ``JUNCTION_GAIN``, the first on a tie."""
+    first = refine(**{**call, "junction_check": False})
+    if not first.ok:
+        return first
+    t0 = time.perf_counter()
+    image, camera, model = call["image"], call["camera"], call["model"]
+    mask = np.asarray(call["mask"], bool)
+    ys, xs = np.nonzero(mask)
+    span = int(max(np.ptp(xs), np.ptp(ys))) + 1
+    edges = EdgeMap(image, window=(int(xs.min()) - span, int(ys.min()) - span, int(xs.max()) + span, int(ys.max()) + span))
+    given = call["occluders"]
+    band = junction_occluders(mask, edges, known=hidden_region(given, mask) if given is not None else None)
+    if band is None:
+        first.time_s += time.perf_counter() - t0
+        return first
+    second = refine(**{**call, "junction_check": False, "occluders": band if given is None else (np.asarray(given, bool) | band)})
+    renderer = call["renderer"] or default_renderer()
+    before = shading_residual(renderer, camera, model, first.pose, image, mask=mask)
+    after = shading_residual(renderer, camera, model, second.pose, image, mask=mask) if second.ok else float("inf")
+    kept = bool(np.isfinite(after) and after < (1.0 - JUNCTION_GAIN) * before)
+    best = second if kept else first
+    best.extra["junction"] = {"band_px": int(band.sum()), "residual_before": before, "residual_after": after, "kept": kept}
+    best.time_s = first.time_s + second.time_s + (time.perf_counter() - t0)
+    return best
+
+
 def _hypotheses(init: Pose, model: ObjectModel, spread_deg: float) -> list[Pose]:
     """The initial pose, turned by +-``spread_deg`` about the camera's x and y axes (out-of-plane
     turns are where silhouettes mislead most), and its discrete-symmetry images."""
@@ -403,6 +435,7 @@ def refine(
     hypothesis_score: float = 0.8,
     hypothesis_iou: float = 0.99,
     source_fallback_score: float = 0.5,
+    junction_check: bool = True,
     depth_search_frac: float = 0.05,
     depth_profile_px: tuple[int, int] | None = None,
     local_search_deg: Sequence[float] = (8.0, 16.0),
@@ -470,6 +503,16 @@ def refine(
             to 0.99 at stop 25, with the mask cover: on the separate sets LM-O ADD-S 0.968 ->
             0.968, within 5 deg & 5 px 0.931 -> 0.942, YCB 0.949 -> 0.953, 0.869 -> 0.879, median
             0.21 -> 0.22 s (0.995: one more YCB target at 0.34 s).
+        junction_check: with a given mask whose outline has stretches that end in a T-junction
+            (:func:`~finepose.fine.evidence.junction_stretches`: an image edge runs on past a
+            corner of the outline, the mark of something in front that nobody segmented), the
+            whole refinement runs again with a band outside the mask along them added to
+            ``occluders`` (:func:`~finepose.fine.evidence.junction_occluders`), and that run
+            replaces the first if the shading one light explains (:func:`shading_residual`, full
+            mesh, inside the mask) departs ``JUNCTION_GAIN`` (3%) less from the image at its pose
+            (``extra["junction"]``; ``time_s``: both runs). The junctions alone are no proof (a
+            background's edges line up with a corner now and then): as occluders outright they
+            lost more targets than they gained (YCB within 5 deg & 5 px 390 -> 382).
         source_fallback_score: with ``features="ensemble"`` and a given mask, where the fit
             scores below this, the whole refinement runs again with each single source's
             anchors and the best-scoring of the four runs is returned (``extra["sources_tried"]``:
@@ -631,6 +674,8 @@ def refine(
             raise FineposeError(f"articulated_options: {', '.join(bad)} not an option of refine_articulated here "
                                 f"(options: {', '.join(sorted(options))})")
         return refine_articulated(image, camera, model, init_pose, init_joints, **given, **extra)
+    if junction_check and mask is not None:
+        return _with_junction_occluders(call)
     if features == "ensemble" and source_fallback_score > 0 and mask is not None:
         return _with_source_fallback(call, source_fallback_score)
     t0 = time.perf_counter()
