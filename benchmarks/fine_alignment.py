@@ -8,7 +8,7 @@ Every run is the refine tier of ``finepose eval`` (init 15 deg / 0.1 / 0.05, see
 ``--estimator fine --option features=F``. Writes DIR/table_3_1.md, DIR/fig_3_4.png, DIR/fig_3_5b.png
 and DIR/summary.json. ``--alignment-only``: the thesis's setting, the features' anchors, PROSAC and
 LM-ICP from the one start, without what ``refine`` adds after it (the restart hypotheses, the local
-search, the depth search, the unfaded and shading finishes: ``ALIGNMENT_ONLY``), which all
+search, the depth search, the unfaded and shading finishes, the T-junction check: ``ALIGNMENT_ONLY``), which all
 features share and which wash out their differences.
 """
 
@@ -26,7 +26,8 @@ from finepose.evaluate.report import per_target_csv
 FEATURES = ["bhog", "shape-context", "chamfer", "ensemble", "none"]
 # refine's options that leave the alignment of the thesis alone (its restarts and finishes off).
 ALIGNMENT_ONLY = {"hypotheses": "false", "local_search_deg": "none", "depth_search_frac": "0",
-                  "unfaded_finish_iterations": "0", "shading_finish_deg": "none", "shading_depth_px": "0"}
+                  "unfaded_finish_iterations": "0", "shading_finish_deg": "none", "shading_depth_px": "0",
+                  "junction_check": "false"}
 LABELS = {"bhog": "Buffer of HOG", "shape-context": "Shape context", "chamfer": "Chamfer (MF)",
           "ensemble": "Ensemble", "none": "Contour ICP only"}
 
