@@ -442,6 +442,24 @@ def test_refine_finds_an_occluder_nobody_segmented_by_its_junctions(renderer, ca
     assert M.mspd(found.pose, truth, pts, camera.K) < 1.0 and M.mspd(told.pose, truth, pts, camera.K) < 1.0
 
 
+def test_shading_admits_a_wider_slack_only_for_a_larger_gain():
+    """The shading steps' rule: within the narrow IoU slack a 3% lower residual will do; giving up
+    up to 0.01 of IoU takes a 15% lower one; more IoU given up, or no gain, never."""
+    from finepose.fine.refine import (
+        SHADING_DEPTH_GAIN, SHADING_DEPTH_IOU_SLACK, SHADING_DEPTH_WIDE_GAIN, SHADING_DEPTH_WIDE_SLACK, shading_admits,
+    )
+
+    tiers = [(SHADING_DEPTH_IOU_SLACK, SHADING_DEPTH_GAIN), (SHADING_DEPTH_WIDE_SLACK, SHADING_DEPTH_WIDE_GAIN)]
+    assert (SHADING_DEPTH_IOU_SLACK, SHADING_DEPTH_GAIN, SHADING_DEPTH_WIDE_SLACK, SHADING_DEPTH_WIDE_GAIN) == (0.005, 0.03, 0.01, 0.15)
+    assert shading_admits(tiers, 0.004, 9.6, 10.0)        # narrow slack, 4% lower
+    assert not shading_admits(tiers, 0.004, 9.8, 10.0)    # 2% lower: too little
+    assert not shading_admits(tiers, 0.008, 9.0, 10.0)    # wider slack, 10% lower: too little
+    assert shading_admits(tiers, 0.008, 8.4, 10.0)        # wider slack, 16% lower
+    assert not shading_admits(tiers, 0.012, 5.0, 10.0)    # past every slack
+    assert shading_admits(tiers, -0.02, 9.6, 10.0)        # covers the mask better
+    assert not shading_admits(tiers[:1], 0.008, 5.0, 10.0)
+
+
 def test_orientation_agreement_on_a_step_edge():
     """A vertical step edge: gradients across it agree, along it and on flat ground do not."""
     from finepose.fine.evidence import EdgeMap

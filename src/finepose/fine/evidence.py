@@ -437,7 +437,7 @@ class EdgeMap:
 
 
 def junction_stretches(mask: np.ndarray, edges: EdgeMap, corner_span_px: int = 4, corner_deg: float = 35.0,
-                       fit_px: int = 14, extend_px: int = 14, clear_px: float = 2.5, min_support: float = 0.6,
+                       fit_px: int = 14, extend_px: int = 14, clear_px: float = 2.5, min_support: float = 0.7,
                        min_run_px: int = 6) -> tuple[np.ndarray, np.ndarray]:
     """Stretches of a mask's outline that end in a T-junction: at a corner of the outline an image
     edge runs on past it, continuing the stretch's own course (its last ``fit_px`` boundary pixels,

@@ -42,6 +42,9 @@ JUNCTION_GAIN = 0.03
 # The shading depth probe (``refine(shading_depth_px=...)``): the same two for its depth refits.
 SHADING_DEPTH_GAIN = 0.03
 SHADING_DEPTH_IOU_SLACK = 0.005
+# ... and a wider IoU slack for a refit whose residual is this much lower.
+SHADING_DEPTH_WIDE_SLACK = 0.01
+SHADING_DEPTH_WIDE_GAIN = 0.15
 # The fit score's overlap with a given mask: the weight of silhouette pixels far outside it
 # (:data:`~finepose.fine.evidence.FAR_OUTSIDE_PX`) in its union.
 FAR_OUTSIDE_WEIGHT = 0.5
@@ -222,6 +225,14 @@ def appearance_agreement(renderer: Renderer, camera: Camera, model: ObjectModel,
     """(:func:`shading_agreement`, :func:`gradient_agreement`) from one render."""
     res, offset = _colour_render(renderer, camera, model, pose)
     return render_shading_agreement(res, offset, image), _gradients(res, offset, edges)
+
+
+def shading_admits(tiers: Sequence[tuple[float, float]], iou_drop: float, residual: float, current: float) -> bool:
+    """Whether a probe replaces the fit in the shading steps of :func:`refine`: some ``(iou_slack,
+    gain)`` of ``tiers`` has the probe's silhouette cover the mask at most ``iou_slack`` less than
+    the fit's (``iou_drop``) and its :func:`shading_residual` at least ``gain`` (a share) below the
+    fit's (``current``). A little more of the outline given up for much better shading."""
+    return any(iou_drop <= slack and residual < (1.0 - gain) * current for slack, gain in tiers)
 
 
 def _colour_render(renderer, camera, model, pose):
@@ -600,7 +611,11 @@ def refine(
             more, the fit refitted with its depth held 2, 4 and 6% nearer and farther
             (:func:`depth_refits`), and the refit whose shading the one best light explains best
             (:func:`shading_residual`) replaces it if its residual is ``SHADING_DEPTH_GAIN`` (3%)
-            lower and its IoU within ``SHADING_DEPTH_IOU_SLACK`` (0.005) of the fit's; 0: off. A
+            lower and its IoU within ``SHADING_DEPTH_IOU_SLACK`` (0.005) of the fit's, or 15% lower
+            (``SHADING_DEPTH_WIDE_GAIN``) and its IoU within 0.01 (``SHADING_DEPTH_WIDE_SLACK``;
+            stop 44: a foam brick 74% visible, 5% too far, refitted 3.9% nearer at a residual of
+            5.03 against 6.16 (the truth's 4.35): YCB ADD-S(0.1 d) 403 -> 404 of 412, no other
+            pose moved, nor on the separate set); 0: off. A
             small plain box 1 m off (30-40 px) shows nearly the same outline 4% nearer and turned a
             few degrees; its faces' shading does not (:func:`depth_profile` picks by the IoU, which
             cannot tell them). Models with colours are left out: LM-ICP's photometric term holds
@@ -652,9 +667,10 @@ def refine(
         (when the local search ran),
         ``depth_profile`` and ``depth_search`` (scale and IoU before / after, when they moved the pose),
         ``unfaded_finish`` (IoU before / after) and ``shading_finish`` (the shading residual before and
-        of the best probe, and whether it was kept) and ``shading_depth`` (likewise, and the depth
-        scale of a kept refit) when they ran, ``init_score``
-        and the feature ``matches`` kept per source.
+        of the probe kept, None if none was, and whether one was) and ``shading_depth`` (likewise, and the depth
+        scale of a kept refit) when they ran, ``junction`` (the band's pixels, the shading residual
+        of each run and whether the second was kept, when the T-junction check found a stretch:
+        ``junction_check``), ``init_score`` and the feature ``matches`` kept per source.
     """
     call = dict(locals())  # the arguments, for the single sources' runs below
     from finepose.models.articulated import ArticulatedModel
@@ -850,17 +866,20 @@ def refine(
         if scored[1] > best_scored[1]:
             best_pose, best_scored = fit.pose, scored
             finish_trace = list(fit.error_trace)
-    def shading_choice(candidates, iou_slack: float):
+    def shading_choice(candidates, tiers, current: float):
         """Of candidate (pose, error trace) pairs, the one whose shading one light explains best
-        among those whose silhouette covers the mask within ``iou_slack`` of the fit's IoU, as
-        (residual, pose, trace, its _fit), or None."""
+        among those that some ``(iou_slack, gain)`` of ``tiers`` admits — its silhouette covers
+        the mask within ``iou_slack`` of the fit's IoU and its residual is ``gain`` below
+        ``current`` — as (residual, pose, trace, its _fit), or None."""
         best = None
+        widest = max(t[0] for t in tiers)
         for pose, trace in candidates:
             scored = _fit(renderer, camera, model, pose, ev, edges, n_points)
-            if scored[1] < best_scored[1] - iou_slack:
+            drop = best_scored[1] - scored[1]
+            if drop > widest:
                 continue
             res = shading_residual(renderer, camera, model, pose, image, mask=ev.mask)
-            if best is None or res < best[0]:
+            if shading_admits(tiers, drop, res, current) and (best is None or res < best[0]):
                 best = (res, pose, trace, scored)
         return best
 
@@ -877,17 +896,17 @@ def refine(
     # Both shading steps: with a mask the fit (as it stands then) covers closely; a fit whose shading
     # cannot be judged (too few pixels seen, an infinite residual) gets no candidates.
     residual = None  # the shading residual at best_pose, once known
-    for step, wanted, candidates, slack, gain in (
-            ("shading_finish", bool(shading_finish_deg), shading_probes, SHADING_FINISH_IOU_SLACK, SHADING_FINISH_GAIN),
+    for step, wanted, candidates, tiers in (
+            ("shading_finish", bool(shading_finish_deg), shading_probes, [(SHADING_FINISH_IOU_SLACK, SHADING_FINISH_GAIN)]),
             ("shading_depth", bool(shading_depth_px) and not model.has_color and ev.mask.sum() < shading_depth_px,
              lambda: ((p, []) for p in depth_refits(renderer, camera, model, best_pose, dense, ev.hidden)),
-             SHADING_DEPTH_IOU_SLACK, SHADING_DEPTH_GAIN)):
+             [(SHADING_DEPTH_IOU_SLACK, SHADING_DEPTH_GAIN), (SHADING_DEPTH_WIDE_SLACK, SHADING_DEPTH_WIDE_GAIN)])):
         if not (wanted and mask is not None and best_fit is not None and best_scored[1] >= shading_finish_min_iou):
             continue
         if residual is None:
             residual = shading_residual(renderer, camera, model, best_pose, image, mask=ev.mask)
-        probe = shading_choice(candidates(), slack) if np.isfinite(residual) else None
-        kept = probe is not None and probe[0] < (1.0 - gain) * residual
+        probe = shading_choice(candidates(), tiers, residual) if np.isfinite(residual) else None
+        kept = probe is not None
         info[step] = {"residual_before": residual, "residual_probe": probe[0] if probe else None, "kept": kept}
         if kept:
             if step == "shading_depth":
