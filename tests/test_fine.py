@@ -611,7 +611,7 @@ def test_ensemble_runs_each_source_where_its_fit_scores_below_the_gate(renderer,
     assert over.score == pytest.approx(max(tried.values()))
     won = max(singles.values(), key=lambda e: e.score) if over.score > alone.score else alone
     assert np.allclose(over.pose.R, won.pose.R) and np.allclose(over.pose.t, won.pose.t)
-    assert over.time_s > alone.time_s
+    assert over.time_s > under.time_s  # (not alone's: the first refinement in a process pays for compiling)
     unmasked = refine(image, camera, duck, start, features="ensemble", source_fallback_score=2.0, **{**kw, "mask": None})
     assert unmasked.ok and "sources_tried" not in unmasked.extra
     behind = Pose(start.R, start.t * np.array([1.0, 1.0, -1.0]))
