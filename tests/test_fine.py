@@ -32,6 +32,17 @@ def _mask(renderer, camera, model, pose):
     return renderer.render_mask(camera, model, pose)
 
 
+def _duck_behind_a_blue_bar(renderer, camera, lmo_models):
+    """The duck behind a blue bar 20 px wide that runs on above and below it, on a grey
+    background: (duck, its eval points, truth, image, the duck's visible mask, the bar, a start)."""
+    duck = lmo_models[9]
+    truth, res, bar, start = _behind_a_bar(renderer, camera, duck, 1, 10)
+    full = res.mask > 0
+    image = np.where(full[..., None], res.rgb, np.uint8(150))
+    image[bar] = (40, 90, 200)
+    return duck, duck.eval_points(), truth, image, full & ~bar, bar, start
+
+
 def _behind_a_bar(renderer, camera, model, seed: int, half_width_px: int):
     """A random view of ``model`` 600 mm away in the image centre, its colour render, a vertical
     bar in front of it (conftest's ``bar_in_front``) and a start 15 deg / 0.1 / 0.05 off, all
@@ -236,6 +247,32 @@ def test_refine_command(tmp_path, lmo_root, lmo_dataset):
     assert bad.returncode == 2 and "none.png" in bad.stderr and not (tmp_path / "bad").exists()
 
 
+def test_refine_command_reports_the_junction_check(tmp_path, renderer, camera, lmo_models, lmo_root):
+    """`finepose refine --mask`: the duck behind a bar nobody segmented (as in
+    test_refine_finds_an_occluder_nobody_segmented_by_its_junctions) — pose.json says the check
+    ran and kept its second run, and the pose is the truth's; `--no-junction-check` leaves it out
+    and the cut misleads the fit."""
+    from finepose.data.io import write_image, write_json
+
+    duck, pts, truth, image, visible, _, start = _duck_behind_a_blue_bar(renderer, camera, lmo_models)
+    write_image(tmp_path / "image.png", image)
+    write_image(tmp_path / "mask.png", (visible * 255).astype(np.uint8))
+    write_json(tmp_path / "camera.json", camera.to_dict())
+    (tmp_path / "init.json").write_text(json.dumps(start.to_dict()))
+    outs = {}
+    for name, flag in (("checked", []), ("unchecked", ["--no-junction-check"])):
+        r = subprocess.run([sys.executable, "-m", "finepose.cli", "refine", str(tmp_path / "image.png"), "--camera", str(tmp_path / "camera.json"),
+                            "--model", str(lmo_root / "models" / "obj_000009.ply"), "--pose", str(tmp_path / "init.json"),
+                            "--mask", str(tmp_path / "mask.png"), "--out", str(tmp_path / name), *flag], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        outs[name] = json.loads((tmp_path / name / "pose.json").read_text())
+    junction = outs["checked"]["junction"]
+    assert junction["kept"] and junction["band_px"] > 0 and junction["residual_after"] < junction["residual_before"]
+    assert "junction" not in outs["unchecked"]
+    assert M.mspd(Pose(outs["checked"]["R"], outs["checked"]["t"]), truth, pts, camera.K) < 1.0
+    assert M.mspd(Pose(outs["unchecked"]["R"], outs["unchecked"]["t"]), truth, pts, camera.K) > 10.0
+
+
 def test_fine_estimator_options(lmo_models):
     from finepose import FineposeError
     from finepose.fine.estimator import FineEstimator
@@ -427,15 +464,10 @@ def test_refine_finds_an_occluder_nobody_segmented_by_its_junctions(renderer, ca
     bar's: the cut along the bar ends in T-junctions, so a second run lets the model pass under
     a band there, and its pose, whose shading one light explains far better, is kept — the fit
     the cut misled is 30 px off, the kept one within a pixel, as if told of the bar."""
-    duck = lmo_models[9]
-    pts = duck.eval_points()
-    truth, res, bar, start = _behind_a_bar(renderer, camera, duck, 1, 10)
-    full = res.mask > 0
-    image = np.where(full[..., None], res.rgb, np.uint8(150))
-    image[bar] = (40, 90, 200)
-    misled = refine(image, camera, duck, start, mask=full & ~bar, renderer=renderer, junction_check=False)
-    found = refine(image, camera, duck, start, mask=full & ~bar, renderer=renderer)
-    told = refine(image, camera, duck, start, mask=full & ~bar, occluders=bar, renderer=renderer)
+    duck, pts, truth, image, visible, bar, start = _duck_behind_a_blue_bar(renderer, camera, lmo_models)
+    misled = refine(image, camera, duck, start, mask=visible, renderer=renderer, junction_check=False)
+    found = refine(image, camera, duck, start, mask=visible, renderer=renderer)
+    told = refine(image, camera, duck, start, mask=visible, occluders=bar, renderer=renderer)
     assert "junction" not in misled.extra and M.mspd(misled.pose, truth, pts, camera.K) > 10.0
     junction = found.extra["junction"]
     assert junction["kept"] and junction["residual_after"] < 0.5 * junction["residual_before"]

@@ -281,10 +281,13 @@ def refine_cmd(
     joints: Optional[str] = typer.Option(None, "--joints", help="Articulated (URDF) model: initial joint values NAME=VALUE,... (rad / mm)."),
     segmentation: str = typer.Option("crf", "--segmentation", help="Without --mask, how a rigid object is cut out: crf (colour + silhouette prior) or grabcut."),
     occluders: Optional[Path] = typer.Option(None, "--occluders", help="Mask (PNG) of other things seen in the image (e.g. other objects' masks): the object may lie hidden under them."),
+    junction_check: bool = typer.Option(True, "--junction-check/--no-junction-check",
+                                        help="With --mask: where its outline ends in T-junctions (something in front nobody segmented), refine again letting the object pass under there and keep the run whose shading fits better."),
 ) -> None:
     """Refine an initial pose of one object in an image (contour features, PROSAC, LM-ICP); for a
     URDF model, the joint values too."""
     import json as _json
+    import math as _math
 
     from finepose.data.io import atomic_path, read_camera, read_image, read_mask, read_pose, write_image
     from finepose.fine.refine import refine
@@ -305,7 +308,7 @@ def refine_cmd(
     occ = read_mask(occluders, cam) if occluders is not None else None
     q0 = _parse_joints(joints)
     est = refine(img, cam, m, init, mask=obs, box=_parse_box(box), features=features, init_joints=q0,
-                 segment_method=segmentation, occluders=occ)
+                 segment_method=segmentation, occluders=occ, junction_check=junction_check)
     if not est.ok:
         raise FineposeError(f"{image}: no pose: {est.failed}")
     result = {
@@ -313,6 +316,8 @@ def refine_cmd(
         "iterations": est.iterations, "time_s": est.time_s, "error_trace_px": est.error_trace,
         "init": init.to_dict(),
     }
+    if "junction" in est.extra:  # the T-junction check ran: its band, both runs' shading residuals, which was kept
+        result["junction"] = {k: (v if not isinstance(v, float) or _math.isfinite(v) else None) for k, v in est.extra["junction"].items()}
     drawn = m
     if "joints" in est.extra:  # articulated: the joint values, and the model posed at them
         result["joints"] = est.extra["joints"]
