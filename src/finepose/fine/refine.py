@@ -359,6 +359,14 @@ def _with_source_fallback(call: dict, below: float) -> Estimate:
     return best
 
 
+def _mask_window(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``: a non-empty mask's box grown on every side by its longer side — where
+    the image's edges and colours matter to its object's fit."""
+    ys, xs = np.nonzero(mask)
+    span = int(max(np.ptp(xs), np.ptp(ys))) + 1
+    return int(xs.min()) - span, int(ys.min()) - span, int(xs.max()) + span, int(ys.max()) + span
+
+
 def _with_junction_occluders(call: dict) -> Estimate:
     """:func:`refine` (``call``: its arguments, a mask given) and, where the mask's outline has
     T-junction stretches, again with a band along them among the occluders; the run whose pose
@@ -369,9 +377,7 @@ def _with_junction_occluders(call: dict) -> Estimate:
     t0 = time.perf_counter()
     image, camera, model = call["image"], call["camera"], call["model"]
     mask = np.asarray(call["mask"], bool)
-    ys, xs = np.nonzero(mask)
-    span = int(max(np.ptp(xs), np.ptp(ys))) + 1
-    edges = EdgeMap(image, window=(int(xs.min()) - span, int(ys.min()) - span, int(xs.max()) + span, int(ys.max()) + span))
+    edges = EdgeMap(image, window=_mask_window(mask))
     given = call["occluders"]
     band = junction_occluders(mask, edges, known=hidden_region(given, mask) if given is not None else None)
     if band is None:
@@ -727,9 +733,7 @@ def refine(
         return failed(str(exc))
 
     info: dict[str, Any] = {}
-    ys, xs = np.nonzero(ev.mask)
-    span = int(max(np.ptp(xs), np.ptp(ys))) + 1
-    window = (int(xs.min()) - span, int(ys.min()) - span, int(xs.max()) + span, int(ys.max()) + span)
+    window = _mask_window(ev.mask)
     edges = EdgeMap(image, window=window)
     full_model, model = model, model.proxy()  # silhouettes are rendered many times: a lighter mesh
     photo = PhotoImage(image, window=window) if (photometric and model.has_color) else None
