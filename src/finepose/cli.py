@@ -287,9 +287,8 @@ def refine_cmd(
     """Refine an initial pose of one object in an image (contour features, PROSAC, LM-ICP); for a
     URDF model, the joint values too."""
     import json as _json
-    import math as _math
 
-    from finepose.data.io import atomic_path, read_camera, read_image, read_mask, read_pose, write_image
+    from finepose.data.io import atomic_path, json_safe, read_camera, read_image, read_mask, read_pose, write_image
     from finepose.fine.refine import refine
     from finepose.models import load_model
     from finepose.render.overlay import draw_overlay
@@ -317,7 +316,7 @@ def refine_cmd(
         "init": init.to_dict(),
     }
     if "junction" in est.extra:  # the T-junction check ran: its band, both runs' shading residuals, which was kept
-        result["junction"] = {k: (v if not isinstance(v, float) or _math.isfinite(v) else None) for k, v in est.extra["junction"].items()}
+        result["junction"] = json_safe(est.extra["junction"])
     drawn = m
     if "joints" in est.extra:  # articulated: the joint values, and the model posed at them
         result["joints"] = est.extra["joints"]

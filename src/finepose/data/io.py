@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -59,6 +60,20 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, (np.bool_,)):
         return bool(o)
     raise TypeError(f"cannot write {type(o).__name__} as JSON")
+
+
+def json_safe(x: Any) -> Any:
+    """``x`` (nested dicts, lists, tuples) as strict JSON can hold it: inf / nan become null,
+    numpy scalars plain numbers."""
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
 
 
 def dumps_json(data: Any) -> str:

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from finepose.data.bop import BopDataset, format_results_csv
-from finepose.data.io import atomic_path, write_image
+from finepose.data.io import atomic_path, json_safe, write_image
 
 PER_TARGET_COLUMNS = [
     "scene_id", "im_id", "obj_id", "gt_id", "visib_fract", "est_obj_id", "score", "failed",
@@ -22,19 +22,6 @@ PER_TARGET_COLUMNS = [
     "viewpoint_mpe", "azimuth_err_deg", "elevation_err_deg", "coarse_rot_err_deg", "re", "rmse", "iterations",
     "time_s", "diameter_mm", "est_R", "est_t", "gt_R", "gt_t", "joint_err_max", "joint_err", "est_joints", "gt_joints",
 ]
-
-
-def _clean(x: Any) -> Any:
-    """JSON-safe: inf/nan become null, numpy scalars plain numbers."""
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
 
 
 def _cell(v: Any) -> str:
@@ -151,7 +138,7 @@ def write_outputs(outcome, out_dir: str | Path, overlays: int = 6) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_text(out_dir / "results.csv", format_results_csv(outcome.results))
     _write_text(out_dir / "per_target.csv", per_target_csv(outcome.rows))
-    summary = _clean(outcome.summary)
+    summary = json_safe(outcome.summary)
     _write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     counted = [r for r in outcome.rows if r["visib_fract"] >= 0.1]
     _cdf_plot(counted or outcome.rows, out_dir / "cdf.png")
