@@ -369,6 +369,7 @@ def estimate_cmd(
     device: str = typer.Option("cpu", "--device", help="cpu or cuda, for the CNN."),
     workers: int = typer.Option(2, "--workers", help="Processes working on each image (1: this process alone)."),
     table: Optional[Path] = typer.Option(None, "--table", help="The plane the objects rest on, where known: JSON with normal and offset_mm (camera frame, mm, normal up) or cam_R_w2c and cam_t_w2c (the world's z = 0 plane, +z up)."),
+    view_net: Optional[Path] = typer.Option(None, "--view-net", help="A view network of this library (finepose train-views): a learned score joins the coarse hypotheses'."),
 ) -> None:
     """Find the library's objects in images: identity, visible mask and 6-DoF pose of each."""
     from finepose.coarse.library import Library
@@ -386,7 +387,13 @@ def estimate_cmd(
     lib = Library.load(library)
     ms = lib.load_models(models)
     opts = PipelineOptions(per_object=per_object, max_refine=max_refine, features=features, refine=not no_refine,
-                           min_score=min_score, classical_too=proposal_sources(proposals)[1])
+                           min_score=min_score, classical_too=proposal_sources(proposals)[1],
+                           view_net=str(view_net) if view_net is not None else None)
+    if view_net is not None:
+        _need_torch()
+        from finepose.cnn.views import load_view_scorer
+
+        load_view_scorer(view_net, lib)  # a bad file fails here, before any image
     proposer = _cnn_proposer(proposals, weights, crf, device, lib.object_ids, str(library))
     t = Table(title=f"finepose estimate: {len(files)} image(s), {len(ms)} objects in the library")
     for col in ("image", "object", "score", "t (mm)", "hidden", "time s"):
@@ -718,6 +725,55 @@ def train_seg_cmd(
     write_json(out.with_suffix(".train.json"), summary)
     state = "done" if ck.complete else "stopped (resume with the same command)"
     out_console.print(f"{state}: {out} at iteration {ck.iteration}; {curve}, {out.with_suffix('.train.json')} ({dt:.0f} s)")
+
+
+@app.command("train-views")
+def train_views_cmd(
+    datasets: list[Path] = typer.Argument(..., help="BOP folders with mask_visib/ (e.g. from finepose synth) showing the library's objects."),
+    library: Path = typer.Option(..., "--library", help="The exemplar library the network scores (finepose library build)."),
+    out: Path = typer.Option(..., "--out", help="View network to write (.pt)."),
+    models: Optional[Path] = typer.Option(None, "--models", help="The library's models, for their symmetries (default: where the library was built from)."),
+    split: Optional[str] = typer.Option(None, "--split", help="Split folder (default: train, else test)."),
+    iterations: int = typer.Option(6000, "--iterations", help="Training steps (batches of --batch-size crops)."),
+    batch_size: int = typer.Option(64, "--batch-size", help="Crops per step."),
+    lr: float = typer.Option(0.001, "--lr", help="AdamW learning rate (cosine-annealed to 0)."),
+    threads: int = typer.Option(2, "--threads", help="CPU threads for torch."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the weights, crops and augmentation."),
+) -> None:
+    """Train a view network for a library: a learned score of each exemplar and roll that joins the
+    coarse hypotheses (finepose estimate --view-net, finepose eval --option view_net=FILE)."""
+    _need_torch()
+    from finepose.cnn.views import ViewCrops, ViewTrainConfig, model_symmetries, train_view_net, view_training_crops
+    from finepose.cnn.train import plot_losses
+    from finepose.coarse.library import Library
+    from finepose.data.io import write_json
+
+    if iterations < 1 or batch_size < 1:
+        raise FineposeError(f"--iterations and --batch-size must be at least 1, got {iterations} and {batch_size}")
+    lib = Library.load(library)
+    ms = lib.load_models(models)
+    parts = []
+    with _progress() as prog:
+        for d in datasets:
+            task = prog.add_task(f"crops {d.name}", total=None)
+            parts.append(view_training_crops(d, lib.object_ids, split, on_image=lambda: prog.advance(task)))
+        crops = ViewCrops.concat(parts)
+        cfg = ViewTrainConfig(iterations=iterations, batch_size=batch_size, lr=lr, seed=seed, threads=threads)
+        task = prog.add_task("train views", total=iterations)
+
+        def step(it: int, loss: float) -> None:
+            prog.update(task, completed=it, description=f"train views loss {loss:.3f}")
+
+        summary = train_view_net(lib, crops, model_symmetries(ms), out, cfg, on_step=step)
+    import torch
+
+    losses = torch.load(out, map_location="cpu", weights_only=True)["losses"]
+    curve = out.with_suffix(".loss.png")
+    plot_losses([{"loss": v} for v in losses], curve, title=f"view network, {len(crops)} objects")
+    summary.update(datasets=[str(d) for d in datasets], library=str(library))
+    write_json(out.with_suffix(".train.json"), summary)
+    out_console.print(f"wrote {out} ({len(crops)} objects, {iterations} steps, {summary['train_s']:.0f} s); {curve}, "
+                      f"{out.with_suffix('.train.json')}")
 
 
 def _crf_option(crf: bool, crf_params: Optional[Path]):

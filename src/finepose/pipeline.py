@@ -85,6 +85,11 @@ class PipelineOptions:
             0.206 -> 0.214); box tier: real LM-O 0.662 either way (ADD-S 0.589 -> 0.611), the
             articulated objects' separate set with the oracle mask 0.416 -> 0.504 of targets within
             5 deg, 3 deg and 5 px.
+        view_net: a learned view score (a file from ``finepose train-views`` for this library;
+            :mod:`finepose.cnn.views`) joins the coarse score of every proposal's hypotheses, times
+            ``view_weight`` (see :func:`~finepose.coarse.identify.coarse_hypotheses`). None: the
+            exemplars' HOG, outline and colour layout alone.
+        view_weight: see ``view_net``.
         max_refine: at most this many (proposal, object) pairs are refined per image, the
             strongest proposals first (bounds the time per image).
         plan_fit_power: the proposals are refined in the order of their score times their
@@ -153,6 +158,8 @@ class PipelineOptions:
     colour_layout_weight: float = 1.0
     choice_gradient_weight: float = 1.0
     choice_shading_weight: float = 0.5
+    view_net: str | None = None
+    view_weight: float = 2.0
     max_refine: int = 8
     plan_fit_power: float = 2.0
     classical_too: bool = False
@@ -298,7 +305,17 @@ def proposal_hypotheses(p: Proposal, image: np.ndarray, camera: Camera, library:
     cands = [o for o in p.obj_ids if o in models]
     per = max(opt.top_k, opt.prescreen, opt.table_pool if table is not None else 0)
     return coarse_hypotheses(library, image, camera, p.box, obj_ids=cands, top_k=per * len(cands), mask=p.mask,
-                             box_search=opt.box_search, colour_layout_weight=opt.colour_layout_weight)
+                             box_search=opt.box_search, colour_layout_weight=opt.colour_layout_weight,
+                             view_scores=view_scorer(opt, library), view_weight=opt.view_weight)
+
+
+def view_scorer(opt: PipelineOptions, library: Library):
+    """The view network of ``opt.view_net`` for ``library`` (loaded once per process), or None."""
+    if opt.view_net is None:
+        return None
+    from finepose.cnn.views import load_view_scorer
+
+    return load_view_scorer(opt.view_net, library)
 
 
 def _resting_shapes(models: Mapping[int, ObjectModel]) -> dict:

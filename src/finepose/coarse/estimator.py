@@ -62,6 +62,9 @@ class NearestExemplarEstimator(Estimator):
         pipe.setdefault("min_score", 0.0)
         pipe["classical_too"] = classical_too
         self.pipeline_options = PipelineOptions(**pipe)
+        from finepose.pipeline import view_scorer
+
+        view_scorer(self.pipeline_options, self.library)  # a bad view network file fails before any image
         self.processes = coerce_option("processes", processes, 1)
         if self.processes < 1:
             raise FineposeError(f"option processes must be at least 1, got {processes}")
@@ -96,6 +99,7 @@ class NearestExemplarEstimator(Estimator):
 
     def estimate_target(self, image, camera, target: TargetInput) -> Estimate:
         from finepose.coarse.identify import coarse_hypotheses, segment_in_box
+        from finepose.pipeline import view_scorer
 
         t0 = time.perf_counter()
         if target.box is None:
@@ -103,7 +107,9 @@ class NearestExemplarEstimator(Estimator):
         mask = target.mask if target.mask is not None else segment_in_box(image, target.box)
         hyps = coarse_hypotheses(self.library, image, camera, target.box, obj_ids=[target.obj_id], top_k=1, mask=mask,
                                  silhouette_weight=self.silhouette_weight, box_search=self.box_search_box_tier,
-                                 colour_layout_weight=self.pipeline_options.colour_layout_weight)
+                                 colour_layout_weight=self.pipeline_options.colour_layout_weight,
+                                 view_scores=view_scorer(self.pipeline_options, self.library),
+                                 view_weight=self.pipeline_options.view_weight)
         if not hyps:
             return Estimate(target.obj_id, None, failed="no exemplar of this object in the library")
         h = hyps[0]
@@ -144,6 +150,7 @@ class PipelineEstimator(NearestExemplarEstimator):
     def estimate_target(self, image, camera, target: TargetInput) -> Estimate:
         from finepose.coarse.identify import coarse_hypotheses, segment_in_box
         from finepose.fine.refine import refine
+        from finepose.pipeline import view_scorer
 
         t0 = time.perf_counter()
         if target.box is None:
@@ -151,7 +158,9 @@ class PipelineEstimator(NearestExemplarEstimator):
         mask = target.mask if target.mask is not None else segment_in_box(image, target.box)
         hyps = coarse_hypotheses(self.library, image, camera, target.box, obj_ids=[target.obj_id], top_k=self.top_k, mask=mask,
                                  silhouette_weight=self.silhouette_weight, box_search=self.box_search_box_tier,
-                                 colour_layout_weight=self.pipeline_options.colour_layout_weight)
+                                 colour_layout_weight=self.pipeline_options.colour_layout_weight,
+                                 view_scores=view_scorer(self.pipeline_options, self.library),
+                                 view_weight=self.pipeline_options.view_weight)
         if not hyps:
             return Estimate(target.obj_id, None, failed="no exemplar of this object in the library")
         # Every hypothesis starts one refinement (each aligned briefly, the best finished); the

@@ -5,7 +5,7 @@ comes from the region's position and size through K."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -152,6 +152,8 @@ def coarse_hypotheses(
     layout_lightness_weight: float = 0.0,
     min_separation_deg: float = 20.0,
     box_search: bool = False,
+    view_scores: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    view_weight: float = 2.0,
 ) -> list[Hypothesis]:
     """Score the region ``box`` of ``image`` against the exemplars (of ``obj_ids``, default all) at
     every roll (``rolls_deg``, default :func:`library_rolls`), best first. A roll is tried by turning
@@ -180,7 +182,13 @@ def coarse_hypotheses(
     on the first 50 synthetic LM-O test images, the 157 objects with a proposal of mask IoU >= 0.5:
     a hypothesis within 20 deg of the truth first for 44% -> 54%, among the best 3 for 54% -> 69%
     with the 9 one-side boxes — as with the true visible box, 69%; for the 13 boxes see
-    :func:`box_variants`.)"""
+    :func:`box_variants`.)
+
+    ``view_scores``: a learned view score (:class:`~finepose.cnn.views.ViewScorer`), called with
+    the masked region's colour crops (R, crop_px, crop_px, 3) turned by each roll and their masks
+    (R, crop_px, crop_px); its (R, E) log-probabilities of the library's exemplars join the score,
+    z-scored, times ``view_weight`` (the same for every box variant: the network sees the region's
+    own box). Needs ``mask`` and a colour image."""
     import cv2
 
     from finepose.coarse.library import LAYOUT_CELLS, SIL_PX, cells_to_lab, colour_cells
@@ -239,6 +247,12 @@ def coarse_hypotheses(
             for o in np.unique(ids[coloured]):
                 layout[..., ids == o] = zscore(-d[..., ids == o])
             scores = scores + colour_layout_weight * layout
+    if view_scores is not None and view_weight and m8 is not None and image.ndim == 3:
+        # The region's own box (the first variant), every roll.
+        rgb_c, m_c = square_crop(image, boxes[0], n), square_crop(m8, boxes[0], n)
+        vs = view_scores(np.stack([cv2.warpAffine(rgb_c, M, (n, n), flags=cv2.INTER_LINEAR) for M in turns]),
+                         np.stack([cv2.warpAffine(m_c, M, (n, n), flags=cv2.INTER_LINEAR) for M in turns]))[:, idx]
+        scores = scores + view_weight * zscore(np.broadcast_to(vs[None], (B, R, len(idx))))
     out: list[Hypothesis] = []
     cos_sep = np.cos(np.radians(min_separation_deg))
     flat = -scores.ravel()
