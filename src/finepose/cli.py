@@ -734,7 +734,7 @@ def train_views_cmd(
     out: Path = typer.Option(..., "--out", help="View network to write (.pt)."),
     models: Optional[Path] = typer.Option(None, "--models", help="The library's models, for their symmetries (default: where the library was built from)."),
     split: Optional[str] = typer.Option(None, "--split", help="Split folder (default: train, else test)."),
-    iterations: int = typer.Option(6000, "--iterations", help="Training steps (batches of --batch-size crops)."),
+    iterations: int = typer.Option(5000, "--iterations", help="Training steps (batches of --batch-size crops)."),
     batch_size: int = typer.Option(64, "--batch-size", help="Crops per step."),
     lr: float = typer.Option(0.001, "--lr", help="AdamW learning rate (cosine-annealed to 0)."),
     threads: int = typer.Option(2, "--threads", help="CPU threads for torch."),

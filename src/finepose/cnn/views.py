@@ -158,7 +158,7 @@ class ViewTrainConfig:
         seed: the draws of crops, rolls and augmentation, and the network's initial weights.
     """
 
-    iterations: int = 6000
+    iterations: int = 5000
     batch_size: int = 64
     lr: float = 0.001
     weight_decay: float = 0.0001
