@@ -186,24 +186,22 @@ class ViewSampler:
         """The rolls (deg) at which some exemplar shows crop ``i``'s object within ``within_deg``."""
         o = int(self.crops.obj_ids[i])
         R0 = self.R0[self.by_obj[o]]
-        out = []
-        for S in self.syms[o]:
-            M = (self.crops.rotations[i] @ S)[None] @ R0.transpose(0, 2, 1)  # ~ Rz(roll) where an exemplar fits
-            a = np.arctan2(M[:, 1, 0], M[:, 0, 0])
-            tr = np.cos(a) * (M[:, 0, 0] + M[:, 1, 1]) + np.sin(a) * (M[:, 1, 0] - M[:, 0, 1]) + M[:, 2, 2]
-            d = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
-            out.extend(np.degrees(a[d < within_deg]))
-        return np.array(out if out else [0.0])
+        # (symmetries, exemplars, 3, 3): ~ Rz(roll) where an exemplar fits
+        M = (self.crops.rotations[i] @ self.syms[o])[:, None] @ R0.transpose(0, 2, 1)[None]
+        a = np.arctan2(M[..., 1, 0], M[..., 0, 0])
+        tr = np.cos(a) * (M[..., 0, 0] + M[..., 1, 1]) + np.sin(a) * (M[..., 1, 0] - M[..., 0, 1]) + M[..., 2, 2]
+        d = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
+        out = np.degrees(a[d < within_deg])  # symmetry by symmetry, each in exemplar order
+        return out if len(out) else np.array([0.0])
 
     def target(self, i: int, roll_deg: float) -> np.ndarray:
         """(E + 1,) the target of crop ``i`` turned by ``roll_deg``."""
         o = int(self.crops.obj_ids[i])
         ex = self.by_obj[o]
         Rh = _rot_z(np.radians(roll_deg)) @ self.R0[ex]
-        d = np.full(len(ex), 180.0)
-        for S in self.syms[o]:
-            tr = np.einsum("eij,ij->e", Rh, self.crops.rotations[i] @ S)
-            d = np.minimum(d, np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1))))
+        T = (self.crops.rotations[i] @ self.syms[o]).reshape(-1, 9)  # every symmetric pose of the truth
+        tr = (T @ Rh.reshape(-1, 9).T).max(axis=0)  # trace(Rh^T T), the nearest symmetric pose
+        d = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
         t = np.zeros(self.E + 1, np.float32)
         near = d < self.cfg.cut_deg
         if near.any():
@@ -338,7 +336,7 @@ class ViewScorer:
             torch.set_num_threads(threads)
 
 
-_SCORERS: dict[tuple[str, str], ViewScorer] = {}
+_SCORERS: dict[tuple[str, int, str], ViewScorer] = {}
 
 
 def load_view_scorer(path: str | Path, library: "Library") -> ViewScorer:
@@ -348,11 +346,12 @@ def load_view_scorer(path: str | Path, library: "Library") -> ViewScorer:
 
     key = library_key(library)
     p = Path(path)
-    cached = _SCORERS.get((str(p.resolve()), key["digest"]))
-    if cached is not None:
-        return cached
     if not p.is_file():
         raise FineposeError(f"{p}: no such view network file")
+    cache_key = (str(p.resolve()), p.stat().st_mtime_ns, key["digest"])  # a file written again is read again
+    cached = _SCORERS.get(cache_key)
+    if cached is not None:
+        return cached
     try:
         data = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many kinds for bad files
@@ -369,5 +368,5 @@ def load_view_scorer(path: str | Path, library: "Library") -> ViewScorer:
     net.load_state_dict({k: v.float() for k, v in data["state_dict"].items()})
     net.eval()
     scorer = ViewScorer(p, key["digest"], net, dict(data.get("summary", {})))
-    _SCORERS[(str(p.resolve()), key["digest"])] = scorer
+    _SCORERS[cache_key] = scorer
     return scorer
