@@ -32,6 +32,7 @@ def main() -> None:
     from finepose.coarse.identify import coarse_hypotheses
     from finepose.coarse.library import Library
     from finepose.data.bop import BopDataset
+    from finepose.propose.proposal import mask_box
 
     lib = Library.load(a.library)
     ds = BopDataset(a.dataset)
@@ -52,8 +53,7 @@ def main() -> None:
                 if g.visib_fract < 0.1 or g.obj_id not in lib.obj_ids:
                     continue
                 m = im.read_mask(g.gt_id)
-                ys, xs = np.nonzero(m)
-                box = (float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1), float(ys.max() - ys.min() + 1))
+                box = mask_box(m)
 
                 def err(R):
                     return min(np.degrees(np.arccos(np.clip((np.trace(R.T @ g.pose.R @ S) - 1) / 2, -1, 1))) for S in syms[g.obj_id])

@@ -97,8 +97,8 @@ def test_view_network_trains_loads_and_refuses_foreign_files(tiny_scenes, lmo_mo
     cfg = ViewTrainConfig(iterations=40, batch_size=8, lr=0.002, wrong_roll_share=0.0, seed=1, threads=1)
     i = int(np.nonzero(crops.obj_ids == 9)[0][0])
     one = ViewCrops(*(getattr(crops, k)[i:i + 1] for k in ("rgb", "masks", "obj_ids", "rotations", "boxes")))
-    summary = train_view_net(lib, one, model_symmetries(lmo_models), out, cfg)
-    losses = torch.load(out, weights_only=True)["losses"]
+    summary, losses = train_view_net(lib, one, model_symmetries(lmo_models), out, cfg)
+    assert losses == torch.load(out, weights_only=True)["losses"]
     assert summary["iterations"] == 40 and len(losses) == 40
     assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5])  # it learns its one object
     scorer = load_view_scorer(out, lib)

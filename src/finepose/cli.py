@@ -375,7 +375,7 @@ def estimate_cmd(
     from finepose.coarse.library import Library
     from finepose.coarse.plane import SupportPlane
     from finepose.data.io import read_camera, read_json
-    from finepose.pipeline import PipelineOptions, estimate_images, image_file_size, list_images, proposal_sources
+    from finepose.pipeline import PipelineOptions, estimate_images, image_file_size, list_images, proposal_sources, view_scorer
 
     if workers < 1:
         raise FineposeError(f"--workers must be at least 1, got {workers}")
@@ -391,9 +391,7 @@ def estimate_cmd(
                            view_net=str(view_net) if view_net is not None else None)
     if view_net is not None:
         _need_torch()
-        from finepose.cnn.views import load_view_scorer
-
-        load_view_scorer(view_net, lib)  # a bad file fails here, before any image
+        view_scorer(opts, lib)  # a bad file fails here, before any image
     proposer = _cnn_proposer(proposals, weights, crf, device, lib.object_ids, str(library))
     t = Table(title=f"finepose estimate: {len(files)} image(s), {len(ms)} objects in the library")
     for col in ("image", "object", "score", "t (mm)", "hidden", "time s"):
@@ -764,10 +762,7 @@ def train_views_cmd(
         def step(it: int, loss: float) -> None:
             prog.update(task, completed=it, description=f"train views loss {loss:.3f}")
 
-        summary = train_view_net(lib, crops, model_symmetries(ms), out, cfg, on_step=step)
-    import torch
-
-    losses = torch.load(out, map_location="cpu", weights_only=True)["losses"]
+        summary, losses = train_view_net(lib, crops, model_symmetries(ms), out, cfg, on_step=step)
     curve = out.with_suffix(".loss.png")
     plot_losses([{"loss": v} for v in losses], curve, title=f"view network, {len(crops)} objects")
     summary.update(datasets=[str(d) for d in datasets], library=str(library))

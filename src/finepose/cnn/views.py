@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from finepose.errors import FineposeError
 
@@ -72,10 +73,15 @@ def view_input(rgb: np.ndarray, masks: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x.transpose(0, 3, 1, 2))
 
 
-def _rot_z(a_rad: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a_rad), np.sin(a_rad)
-    z, o = np.zeros_like(c), np.ones_like(c)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+def _stored_box(box: Sequence[float]) -> tuple[float, float, float, float]:
+    """The square a training crop keeps around an object's visible box (x, y, w, h)."""
+    x, y, w, h = (float(v) for v in box)
+    s = max(w, h) * STORE_FACTOR
+    return (x + w / 2 - s / 2, y + h / 2 - s / 2, s, s)
+
+
+def _affine3(M: np.ndarray) -> np.ndarray:
+    return np.vstack([M, [0.0, 0.0, 1.0]])
 
 
 def exemplar_rotations(library: "Library") -> np.ndarray:
@@ -114,6 +120,7 @@ def view_training_crops(root: str | Path, obj_ids: Sequence[int], split: str | N
     from finepose.cnn.datasets import BopSegDataset
     from finepose.coarse.library import square_crop
     from finepose.geometry.viewpoint import ray_rotation
+    from finepose.propose.proposal import mask_box
 
     ds = BopSegDataset(root, split, require_masks=True)
     rgb, masks, objs, rots, boxes = [], [], [], [], []
@@ -126,17 +133,15 @@ def view_training_crops(root: str | Path, obj_ids: Sequence[int], split: str | N
             m = im.read_mask(g.gt_id)
             if m is None:
                 raise FineposeError(f"{im.mask_path(g.gt_id)}: missing instance mask")
-            ys, xs = np.nonzero(m)
-            if len(xs) < 30:
+            if m.sum() < 30:
                 continue
-            x, y, w, h = float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1), float(ys.max() - ys.min() + 1)
-            s = max(w, h) * STORE_FACTOR
-            around = (x + w / 2 - s / 2, y + h / 2 - s / 2, s, s)
+            box = mask_box(m)
+            around = _stored_box(box)
             rgb.append(square_crop(image, around, store_px, pad_frac=0.0))
             masks.append(square_crop(m.astype(np.uint8) * 255, around, store_px, pad_frac=0.0))
             objs.append(g.obj_id)
             rots.append(ray_rotation(g.pose.t).T @ g.pose.R)
-            boxes.append((x, y, w, h))
+            boxes.append(box)
         if on_image is not None:
             on_image()
     if not objs:
@@ -198,7 +203,7 @@ class ViewSampler:
         """(E + 1,) the target of crop ``i`` turned by ``roll_deg``."""
         o = int(self.crops.obj_ids[i])
         ex = self.by_obj[o]
-        Rh = _rot_z(np.radians(roll_deg)) @ self.R0[ex]
+        Rh = Rotation.from_euler("z", roll_deg, degrees=True).as_matrix() @ self.R0[ex]
         T = (self.crops.rotations[i] @ self.syms[o]).reshape(-1, 9)  # every symmetric pose of the truth
         tr = (T @ Rh.reshape(-1, 9).T).max(axis=0)  # trace(Rh^T T), the nearest symmetric pose
         d = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
@@ -216,19 +221,19 @@ class ViewSampler:
         by ``roll_deg``: (S, S, 3) float32 RGB and (S, S) uint8 mask, with the augmentation."""
         import cv2
 
+        from finepose.coarse.library import square_crop_matrix
+
         rng, n = self.rng, self.n
         x, y, w, h = (float(v) for v in self.crops.boxes[i])
-        side = max(w, h) * STORE_FACTOR + 2  # square_crop's framing of the stored square
-        ox, oy = x + w / 2 - side / 2, y + h / 2 - side / 2
-        k = side / self.crops.rgb.shape[1]  # image px per stored px
+        stored = _affine3(square_crop_matrix(_stored_box((x, y, w, h)), self.crops.rgb.shape[1], pad_frac=0.0))
         if jitter:  # a proposal's box is not the visible one
             x += rng.normal(0, 0.05) * w
             y += rng.normal(0, 0.05) * h
             w *= math.exp(rng.normal(0, 0.08))
             h *= math.exp(rng.normal(0, 0.08))
-        s = n / (max(w, h) * 1.16 + 2)  # square_crop's pad of 0.08 a side
-        A = np.array([[k * s, 0, (ox - x - w / 2) * s + n / 2], [0, k * s, (oy - y - h / 2) * s + n / 2], [0, 0, 1]])
-        M = (np.vstack([cv2.getRotationMatrix2D((n / 2.0, n / 2.0), float(roll_deg), 1.0), [0, 0, 1]]) @ A)[:2]
+        # stored crop -> image -> the coarse stage's crop of the (jittered) box -> turned by the roll
+        turn = _affine3(cv2.getRotationMatrix2D((n / 2.0, n / 2.0), float(roll_deg), 1.0))
+        M = (turn @ _affine3(square_crop_matrix((x, y, w, h), n)) @ np.linalg.inv(stored))[:2]
         img = cv2.warpAffine(self.crops.rgb[i], M, (n, n), flags=cv2.INTER_LINEAR).astype(np.float32)
         m = cv2.warpAffine(self.crops.masks[i], M, (n, n), flags=cv2.INTER_LINEAR)
         if jitter:
@@ -268,9 +273,11 @@ def model_symmetries(models: dict) -> dict[int, np.ndarray]:
 
 
 def train_view_net(library: "Library", crops: ViewCrops, symmetries: dict[int, np.ndarray], out: str | Path,
-                   config: ViewTrainConfig = ViewTrainConfig(), on_step: Callable[[int, float], None] | None = None) -> dict:
+                   config: ViewTrainConfig = ViewTrainConfig(),
+                   on_step: Callable[[int, float], None] | None = None) -> tuple[dict, list[float]]:
     """Train a view network for ``library`` on ``crops`` and write it to ``out`` (atomically);
-    returns the training summary (also in the file). ``on_step(iteration, loss)`` after each step.
+    returns the training summary and the loss of every step (both also in the file).
+    ``on_step(iteration, loss)`` after each step.
 
     Call it before the process's first render (or import ``torch._dynamo`` before it): torch's
     optimizers load triton, which crashes a process where Mesa's EGL driver has loaded its LLVM."""
@@ -309,7 +316,7 @@ def train_view_net(library: "Library", crops: ViewCrops, symmetries: dict[int, n
             "summary": summary, "losses": losses}
     with atomic_path(out) as tmp:
         torch.save(data, tmp)
-    return summary
+    return summary, losses
 
 
 @dataclass

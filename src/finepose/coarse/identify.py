@@ -216,8 +216,8 @@ def coarse_hypotheses(
     # Every roll of every box's crop at once: one HOG stack and one product with the classifiers.
     B, R = len(boxes), len(rolls)
 
-    def turned_crops(img: np.ndarray, size: int, rots: Sequence[np.ndarray]) -> np.ndarray:
-        crops = [square_crop(img, bx, size) for bx in boxes]  # each box cropped once, turned per roll
+    def turned_crops(img: np.ndarray, size: int, rots: Sequence[np.ndarray], bxs: Sequence = boxes) -> np.ndarray:
+        crops = [square_crop(img, bx, size) for bx in bxs]  # each box cropped once, turned per roll
         return np.stack([cv2.warpAffine(c, M, (size, size), flags=cv2.INTER_LINEAR) for c in crops for M in rots])
 
     turned = turned_crops(gray, n, turns)
@@ -249,9 +249,7 @@ def coarse_hypotheses(
             scores = scores + colour_layout_weight * layout
     if view_scores is not None and view_weight and m8 is not None and image.ndim == 3:
         # The region's own box (the first variant), every roll.
-        rgb_c, m_c = square_crop(image, boxes[0], n), square_crop(m8, boxes[0], n)
-        vs = view_scores(np.stack([cv2.warpAffine(rgb_c, M, (n, n), flags=cv2.INTER_LINEAR) for M in turns]),
-                         np.stack([cv2.warpAffine(m_c, M, (n, n), flags=cv2.INTER_LINEAR) for M in turns]))[:, idx]
+        vs = view_scores(turned_crops(image, n, turns, boxes[:1]), turned_crops(m8, n, turns, boxes[:1]))[:, idx]
         scores = scores + view_weight * zscore(np.broadcast_to(vs[None], (B, R, len(idx))))
     out: list[Hypothesis] = []
     cos_sep = np.cos(np.radians(min_separation_deg))

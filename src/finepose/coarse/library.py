@@ -94,17 +94,22 @@ def hog_features(gray: np.ndarray) -> np.ndarray:
     return out[0] if single else out
 
 
+def square_crop_matrix(box: tuple[float, float, float, float], size: int, pad_frac: float = 0.08) -> np.ndarray:
+    """(2, 3) the affine map from image pixels to :func:`square_crop`'s crop of ``box``."""
+    x, y, w, h = box
+    side = max(w, h) * (1 + 2 * pad_frac) + 2
+    cx, cy = x + w / 2.0, y + h / 2.0
+    s = size / side
+    return np.array([[s, 0, size / 2.0 - s * cx], [0, s, size / 2.0 - s * cy]], dtype=np.float64)
+
+
 def square_crop(image: np.ndarray, box: tuple[float, float, float, float], size: int, pad_frac: float = 0.08) -> np.ndarray:
     """The square around ``box`` (x, y, w, h), padded by ``pad_frac`` of its side, resized to ``size``
     (pixels outside the image are black)."""
     import cv2
 
-    x, y, w, h = box
-    side = max(w, h) * (1 + 2 * pad_frac) + 2
-    cx, cy = x + w / 2.0, y + h / 2.0
-    s = size / side
-    M = np.array([[s, 0, size / 2.0 - s * cx], [0, s, size / 2.0 - s * cy]], dtype=np.float64)
-    return cv2.warpAffine(image, M, (size, size), flags=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR,
+    M = square_crop_matrix(box, size, pad_frac)
+    return cv2.warpAffine(image, M, (size, size), flags=cv2.INTER_AREA if M[0, 0] < 1 else cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
