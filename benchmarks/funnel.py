@@ -37,8 +37,7 @@ def main() -> None:
 
     from finepose.coarse.library import Library
     from finepose.data.bop import BopDataset
-    from finepose.pipeline import PipelineOptions, _plan, rank_candidates
-    from finepose.propose.classical import propose_regions
+    from finepose.pipeline import PipelineOptions, _plan, classical_proposals, rank_candidates
     from finepose.propose.proposal import mask_iou
 
     threadpool_limits(1)
@@ -56,8 +55,7 @@ def main() -> None:
     images = list(ds.images())[: a.limit]
     for k, im in enumerate(images):
         image = im.read_rgb()
-        props = propose_regions(image, im.camera, library, {o: models[o].diameter_mm for o in models},
-                                obj_ids=list(models), per_object=opt.per_object, depth_range_mm=opt.depth_range_mm)
+        props = classical_proposals(image, im.camera, library, models, opt)
         planned = {id(p) for p, _ in _plan(props, library, models, opt)}
         chosen: dict[int, int | None] = {}
         for g in im.gt:

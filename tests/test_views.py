@@ -65,6 +65,34 @@ def test_training_crop_is_the_coarse_stage_crop(tiny_scenes, lmo_models, duck_ap
         assert np.abs(got - want)[inside].mean() < 8.0  # two interpolations instead of one
 
 
+def test_proposal_masks_add_a_crop_for_each_object_a_proposal_covers(tiny_scenes, duck_ape_library):
+    from finepose.propose.proposal import Proposal, mask_box
+
+    lib = duck_ape_library
+    plain = view_training_crops(tiny_scenes, lib.object_ids)
+    images = list(BopDataset(tiny_scenes, "train").images())
+    first = images[0]
+    g = next(g for g in first.gt if g.visib_fract >= 0.1)
+    vis = first.read_mask(g.gt_id)
+    shrunk = cv2.erode(vis.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)  # IoU well over 0.5
+    stray = np.zeros_like(vis)
+    stray[:10, :10] = True
+
+    def proposer(image, camera):
+        assert image.shape[:2] == vis.shape and camera.K.shape == (3, 3)
+        if np.array_equal(image, first.read_rgb()):
+            return [Proposal(stray, mask_box(stray), 1.0), Proposal(shrunk, mask_box(shrunk), 0.5)]
+        return [Proposal(stray, mask_box(stray), 1.0)]  # covers nothing: no crop
+
+    got = view_training_crops(tiny_scenes, lib.object_ids, proposer=proposer)
+    assert len(got) == len(plain) + 1
+    # the first object's own crop, then the one the proposal's mask and box cut, same truth
+    assert np.allclose(got.boxes[0], plain.boxes[0]) and np.allclose(got.boxes[1], mask_box(shrunk))
+    assert got.obj_ids[1] == got.obj_ids[0] == g.obj_id and np.allclose(got.rotations[1], got.rotations[0])
+    assert (got.masks[1] > 127).sum() < (got.masks[0] > 127).sum()
+    assert np.array_equal(got.rgb[2:], plain.rgb[1:])
+
+
 def test_target_is_spread_over_the_exemplars_that_show_the_object(duck_ape_library):
     lib = duck_ape_library
     R0 = exemplar_rotations(lib)
@@ -154,10 +182,12 @@ def test_cli_train_views_and_estimate_with_it(tiny_scenes, duck_ape_library, lmo
     models = lmo_root / "models"
     out = tmp_path / "v.pt"
     r = run("train-views", tiny_scenes, "--library", lib_path, "--models", models, "--out", out, "--iterations", 3, "--batch-size", 4,
-            "--threads", 1)
+            "--threads", 1, "--proposal-masks")
     assert r.returncode == 0, r.stderr
     summary = json.loads(out.with_suffix(".train.json").read_text())
-    assert summary["iterations"] == 3 and summary["instances"] > 0
+    assert summary["iterations"] == 3 and summary["proposal_masks"] is True
+    # the proposals' crops join the annotated objects' own (synthetic scenes: they cover some)
+    assert summary["instances"] > len(view_training_crops(tiny_scenes, duck_ape_library.object_ids))
     assert out.with_suffix(".loss.png").stat().st_size > 0
     im = next(iter(BopDataset(tiny_scenes, "train").images()))
     est = ("estimate", im.rgb_path(), "--library", lib_path, "--models", models, "--camera", tiny_scenes / "camera.json")

@@ -737,6 +737,7 @@ def train_views_cmd(
     lr: float = typer.Option(0.001, "--lr", help="AdamW learning rate (cosine-annealed to 0)."),
     threads: int = typer.Option(2, "--threads", help="CPU threads for torch."),
     seed: int = typer.Option(0, "--seed", help="Seed of the weights, crops and augmentation."),
+    proposal_masks: bool = typer.Option(False, "--proposal-masks", help="Also train on the classical proposals' masks and boxes of the objects they cover (runs the proposals on every training image, about 1 s each)."),
 ) -> None:
     """Train a view network for a library: a learned score of each exemplar and roll that joins the
     coarse hypotheses (finepose estimate --view-net, finepose eval --option view_net=FILE)."""
@@ -750,11 +751,21 @@ def train_views_cmd(
         raise FineposeError(f"--iterations and --batch-size must be at least 1, got {iterations} and {batch_size}")
     lib = Library.load(library)
     ms = lib.load_models(models)
+
+    def proposer(image, camera):
+        from threadpoolctl import threadpool_limits
+
+        from finepose.pipeline import classical_proposals
+
+        with threadpool_limits(1):  # as the pipeline runs them
+            return classical_proposals(image, camera, lib, ms, threads=threads)
+
     parts = []
     with _progress() as prog:
         for d in datasets:
             task = prog.add_task(f"crops {d.name}", total=None)
-            parts.append(view_training_crops(d, lib.object_ids, split, on_image=lambda: prog.advance(task)))
+            parts.append(view_training_crops(d, lib.object_ids, split, on_image=lambda: prog.advance(task),
+                                             proposer=proposer if proposal_masks else None))
         crops = ViewCrops.concat(parts)
         cfg = ViewTrainConfig(iterations=iterations, batch_size=batch_size, lr=lr, seed=seed, threads=threads)
         task = prog.add_task("train views", total=iterations)
@@ -765,7 +776,7 @@ def train_views_cmd(
         summary, losses = train_view_net(lib, crops, model_symmetries(ms), out, cfg, on_step=step)
     curve = out.with_suffix(".loss.png")
     plot_losses([{"loss": v} for v in losses], curve, title=f"view network, {len(crops)} objects")
-    summary.update(datasets=[str(d) for d in datasets], library=str(library))
+    summary.update(datasets=[str(d) for d in datasets], library=str(library), proposal_masks=proposal_masks)
     write_json(out.with_suffix(".train.json"), summary)
     out_console.print(f"wrote {out} ({len(crops)} objects, {iterations} steps, {summary['train_s']:.0f} s); {curve}, "
                       f"{out.with_suffix('.train.json')}")

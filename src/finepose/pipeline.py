@@ -183,6 +183,19 @@ class PipelineOptions:
     depth_range_mm: tuple[float, float] = (300.0, 2000.0)
 
 
+def classical_proposals(image: np.ndarray, camera: Camera, library: Library, models: Mapping[int, ObjectModel],
+                        options: PipelineOptions | None = None, threads: int = 1) -> list:
+    """The classical region proposals the pipeline takes in ``image`` (H, W, 3) RGB uint8 for the
+    library's objects that have a model (``options``' ``per_object`` and ``depth_range_mm``; see
+    :func:`~finepose.propose.classical.propose_regions`)."""
+    from finepose.propose.classical import propose_regions
+
+    opt = options or PipelineOptions()
+    lib_ids = [o for o in library.object_ids if o in models]
+    return propose_regions(image, camera, library, {o: models[o].diameter_mm for o in lib_ids}, obj_ids=lib_ids,
+                           per_object=opt.per_object, depth_range_mm=opt.depth_range_mm, threads=threads)
+
+
 def proposal_sources(proposals: str, what: str = "--proposals") -> tuple[bool, bool]:
     """(take the CNN's proposals, join the classical ones to them) for a choice of region proposals
     ``classical``, ``cnn`` or ``cnn+classical`` (see ``PipelineOptions.classical_too``); any other
@@ -230,8 +243,6 @@ def find_objects(
 
 
 def _find_objects(image, camera, library, models, opt: PipelineOptions, proposals, renderer, pool, table) -> list[Estimate]:
-    from finepose.propose.classical import propose_regions
-
     camera.check_image(image, "image")
     if pool is not None and (pool.library is not library or pool.models is not models):
         raise FineposeError("the ProposalPool holds another library or models than find_objects was given")
@@ -241,9 +252,7 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
         raise FineposeError("none of the library's objects has a model")
     t0 = time.perf_counter()
     if proposals is None or opt.classical_too:
-        classical = propose_regions(image, camera, library, {o: models[o].diameter_mm for o in lib_ids}, obj_ids=lib_ids,
-                                    per_object=opt.per_object, depth_range_mm=opt.depth_range_mm,
-                                    threads=pool.processes if pool is not None else 1)
+        classical = classical_proposals(image, camera, library, models, opt, threads=pool.processes if pool is not None else 1)
         proposals = classical if proposals is None else [*proposals, *classical]
     plan = _plan(proposals, library, models, opt)
     # The resting poses (~0.5 s per model, cached on this process's models) go to the pool's

@@ -30,6 +30,7 @@ from finepose.errors import FineposeError
 
 if TYPE_CHECKING:
     from finepose.coarse.library import Library
+    from finepose.geometry.camera import Camera
 
 FORMAT = "finepose-views"
 VERSION = 1
@@ -114,19 +115,35 @@ class ViewCrops:
 
 
 def view_training_crops(root: str | Path, obj_ids: Sequence[int], split: str | None = None, min_visib_fract: float = 0.1,
-                        store_px: int = 96, on_image: Callable[[], None] | None = None) -> ViewCrops:
+                        store_px: int = 96, on_image: Callable[[], None] | None = None,
+                        proposer: Callable[[np.ndarray, "Camera"], list] | None = None, proposal_iou: float = 0.5) -> ViewCrops:
     """The annotated objects of ``obj_ids`` in a BOP dataset folder ``root`` (visible masks needed,
-    split ``train`` when there is one), at least ``min_visib_fract`` visible."""
+    split ``train`` when there is one), at least ``min_visib_fract`` visible.
+
+    With a ``proposer`` (image (H, W, 3) RGB uint8, camera -> proposals, e.g. the pipeline's
+    :func:`~finepose.pipeline.classical_proposals`) each object that a proposal covers (mask IoU
+    >= ``proposal_iou`` with its visible mask) gets a second crop with the mask and box of the
+    proposal that covers it best: the faults the coarse stage meets, as they are."""
     from finepose.cnn.datasets import BopSegDataset
     from finepose.coarse.library import square_crop
     from finepose.geometry.viewpoint import ray_rotation
-    from finepose.propose.proposal import mask_box
+    from finepose.propose.proposal import mask_box, mask_iou
 
     ds = BopSegDataset(root, split, require_masks=True)
     rgb, masks, objs, rots, boxes = [], [], [], [], []
     wanted = set(int(o) for o in obj_ids)
+
+    def add(image: np.ndarray, m: np.ndarray, box: tuple, obj_id: int, R: np.ndarray) -> None:
+        around = _stored_box(box)
+        rgb.append(square_crop(image, around, store_px, pad_frac=0.0))
+        masks.append(square_crop(m.astype(np.uint8) * 255, around, store_px, pad_frac=0.0))
+        objs.append(obj_id)
+        rots.append(R)
+        boxes.append(tuple(float(v) for v in box))
+
     for im in ds.images:
         image = im.read_rgb()
+        props = proposer(image, im.camera) if proposer is not None else []
         for g in im.gt:
             if g.obj_id not in wanted or g.visib_fract < min_visib_fract:
                 continue
@@ -135,13 +152,13 @@ def view_training_crops(root: str | Path, obj_ids: Sequence[int], split: str | N
                 raise FineposeError(f"{im.mask_path(g.gt_id)}: missing instance mask")
             if m.sum() < 30:
                 continue
-            box = mask_box(m)
-            around = _stored_box(box)
-            rgb.append(square_crop(image, around, store_px, pad_frac=0.0))
-            masks.append(square_crop(m.astype(np.uint8) * 255, around, store_px, pad_frac=0.0))
-            objs.append(g.obj_id)
-            rots.append(ray_rotation(g.pose.t).T @ g.pose.R)
-            boxes.append(box)
+            R = ray_rotation(g.pose.t).T @ g.pose.R
+            add(image, m, mask_box(m), g.obj_id, R)
+            if props:
+                ious = [mask_iou(p.mask, m) for p in props]
+                best = int(np.argmax(ious))
+                if ious[best] >= proposal_iou:
+                    add(image, props[best].mask, props[best].box, g.obj_id, R)
         if on_image is not None:
             on_image()
     if not objs:
