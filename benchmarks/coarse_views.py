@@ -26,7 +26,8 @@ def main() -> None:
     ap.add_argument("--weights", default="1,2,4", help="view weights to try (with --view-net)")
     ap.add_argument("--limit", type=int, default=None, help="first N images only")
     ap.add_argument("--out", default=None, help="markdown file to write")
-    ap.add_argument("--masks", choices=["true", "proposals"], default="true")
+    ap.add_argument("--masks", choices=["true", "proposals"], default="true",
+                    help="the targets' true visible masks, or the covering classical proposals' masks and boxes")
     a = ap.parse_args()
 
     from threadpoolctl import threadpool_limits
@@ -36,7 +37,7 @@ def main() -> None:
     from finepose.coarse.library import Library
     from finepose.data.bop import BopDataset
     from finepose.pipeline import classical_proposals
-    from finepose.propose.proposal import mask_box, mask_iou
+    from finepose.propose.proposal import covering_proposal, mask_box
 
     lib = Library.load(a.library)
     ds = BopDataset(a.dataset)
@@ -62,10 +63,9 @@ def main() -> None:
                 m = im.read_mask(g.gt_id)
                 box = mask_box(m)
                 if a.masks == "proposals":
-                    ious = [mask_iou(p.mask, m) for p in props]
-                    if not ious or max(ious) < 0.5:
+                    p = covering_proposal(props, m)
+                    if p is None:
                         continue
-                    p = props[int(np.argmax(ious))]
                     m, box = p.mask, p.box
 
                 def err(R):

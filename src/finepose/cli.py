@@ -742,30 +742,25 @@ def train_views_cmd(
     """Train a view network for a library: a learned score of each exemplar and roll that joins the
     coarse hypotheses (finepose estimate --view-net, finepose eval --option view_net=FILE)."""
     _need_torch()
+    from threadpoolctl import threadpool_limits
+
     from finepose.cnn.views import ViewCrops, ViewTrainConfig, model_symmetries, train_view_net, view_training_crops
     from finepose.cnn.train import plot_losses
     from finepose.coarse.library import Library
     from finepose.data.io import write_json
+    from finepose.pipeline import classical_proposals
 
     if iterations < 1 or batch_size < 1:
         raise FineposeError(f"--iterations and --batch-size must be at least 1, got {iterations} and {batch_size}")
     lib = Library.load(library)
     ms = lib.load_models(models)
-
-    def proposer(image, camera):
-        from threadpoolctl import threadpool_limits
-
-        from finepose.pipeline import classical_proposals
-
-        with threadpool_limits(1):  # as the pipeline runs them
-            return classical_proposals(image, camera, lib, ms, threads=threads)
-
+    proposer = (lambda image, camera: classical_proposals(image, camera, lib, ms, threads=threads)) if proposal_masks else None
     parts = []
     with _progress() as prog:
-        for d in datasets:
-            task = prog.add_task(f"crops {d.name}", total=None)
-            parts.append(view_training_crops(d, lib.object_ids, split, on_image=lambda: prog.advance(task),
-                                             proposer=proposer if proposal_masks else None))
+        with threadpool_limits(1):  # small arrays, and the proposals run as in the pipeline
+            for d in datasets:
+                task = prog.add_task(f"crops {d.name}", total=None)
+                parts.append(view_training_crops(d, lib.object_ids, split, on_image=lambda: prog.advance(task), proposer=proposer))
         crops = ViewCrops.concat(parts)
         cfg = ViewTrainConfig(iterations=iterations, batch_size=batch_size, lr=lr, seed=seed, threads=threads)
         task = prog.add_task("train views", total=iterations)

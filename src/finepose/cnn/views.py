@@ -127,7 +127,7 @@ def view_training_crops(root: str | Path, obj_ids: Sequence[int], split: str | N
     from finepose.cnn.datasets import BopSegDataset
     from finepose.coarse.library import square_crop
     from finepose.geometry.viewpoint import ray_rotation
-    from finepose.propose.proposal import mask_box, mask_iou
+    from finepose.propose.proposal import covering_proposal, mask_box
 
     ds = BopSegDataset(root, split, require_masks=True)
     rgb, masks, objs, rots, boxes = [], [], [], [], []
@@ -154,11 +154,9 @@ def view_training_crops(root: str | Path, obj_ids: Sequence[int], split: str | N
                 continue
             R = ray_rotation(g.pose.t).T @ g.pose.R
             add(image, m, mask_box(m), g.obj_id, R)
-            if props:
-                ious = [mask_iou(p.mask, m) for p in props]
-                best = int(np.argmax(ious))
-                if ious[best] >= proposal_iou:
-                    add(image, props[best].mask, props[best].box, g.obj_id, R)
+            p = covering_proposal(props, m, proposal_iou)
+            if p is not None:
+                add(image, p.mask, p.box, g.obj_id, R)
         if on_image is not None:
             on_image()
     if not objs:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 
@@ -45,3 +46,12 @@ def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two (H, W) masks (0 when both are empty)."""
     union = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / union) if union else 0.0
+
+
+def covering_proposal(proposals: Sequence[Proposal], mask: np.ndarray, min_iou: float = 0.5) -> Proposal | None:
+    """The proposal whose mask overlaps ``mask`` (H, W) most, if by mask IoU >= ``min_iou``
+    (the first of equals); None when none does."""
+    ious = [mask_iou(p.mask, mask) for p in proposals]
+    if not ious or max(ious) < min_iou:
+        return None
+    return proposals[int(np.argmax(ious))]
