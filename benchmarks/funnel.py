@@ -8,7 +8,8 @@ Per target (visible fraction >= 0.1) the first stage it fails, in the pipeline's
 (such a proposal lists the true object), ``planned`` (such a proposal is among those refined),
 ``chosen`` (the true object ranks first among that proposal's candidates:
 ``pipeline.rank_candidates``), ``matched`` (the run's estimate matched to it has the
-true object), ``within 6 deg``. Uses the pipeline's default options; writes a markdown table
+true object), ``within 6 deg``. Uses the pipeline's default options but those given with
+``--option`` (as the run's ``finepose eval --option``); writes a markdown table
 (overall and per object) and prints it.
 """
 
@@ -31,10 +32,14 @@ def main() -> None:
     ap.add_argument("run_dir")
     ap.add_argument("--limit", type=int, default=None, help="first N images only")
     ap.add_argument("--out", default=None, help="markdown file (default RUN_DIR/funnel.md)")
+    ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                    help="a PipelineOptions setting the run was made with (e.g. per_object=5, view_net=V.pt); repeatable")
     a = ap.parse_args()
 
     from threadpoolctl import threadpool_limits
 
+    from finepose.cli import _parse_options
+    from finepose.coarse.estimator import pipeline_settings
     from finepose.coarse.library import Library
     from finepose.data.bop import BopDataset
     from finepose.pipeline import PipelineOptions, _plan, classical_proposals, rank_candidates
@@ -45,7 +50,10 @@ def main() -> None:
     library = Library.load(a.library)
     models = ds.load_models()
     models = {o: m for o, m in models.items() if o in library.object_ids}
-    opt = PipelineOptions()
+    given = _parse_options(a.option)
+    opt = PipelineOptions(**pipeline_settings(given))
+    if given:
+        raise SystemExit(f"--option: not PipelineOptions settings: {', '.join(given)}")
     run = {}
     with open(Path(a.run_dir) / "per_target.csv") as f:
         for r in csv.DictReader(f):

@@ -21,6 +21,8 @@ def found(scene, duck_ape_library, lmo_models, renderer):
 
 def test_find_objects_on_a_rendered_scene(found, scene, lmo_models):
     image, cam, truths, masks = scene
+    # One estimate each: a second fit of the duck far behind the first, all but hidden by it
+    # (found by one of the 5 windows per object), is dropped (max_hidden_fraction).
     assert sorted(e.obj_id for e in found) == [1, 9]
     for e in found:
         truth = truths[e.obj_id]
@@ -145,6 +147,12 @@ def test_depth_order_of_overlapping_objects(lmo_models, renderer, camera):
     assert back.extra["hidden_fraction"] > 0.2 and back.extra["behind"] == [1] and front.extra["in_front_of"] == [0]
     alone = renderer.render_mask(camera, lmo_models[1], back.pose) > 0
     assert back.extra["mask"].sum() < alone.sum() and not np.logical_and(back.extra["mask"], front.extra["mask"]).any()
+    # Hidden by a better-scoring estimate: the share counted against it; by a weaker one: not.
+    assert back.extra["hidden_by_better_fraction"] == pytest.approx(back.extra["hidden_fraction"])
+    front.score = 0.7
+    _depth_order(ests, [renderer.render_mask(camera, lmo_models[e.obj_id], e.pose) > 0 for e in ests],
+                 [lmo_models[e.obj_id] for e in ests], camera, renderer)
+    assert back.extra["hidden_fraction"] > 0.2 and back.extra["hidden_by_better_fraction"] == 0.0
 
 
 def test_rle_round_trip():

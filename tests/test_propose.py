@@ -118,6 +118,23 @@ def test_plain_objects_that_touch_get_a_proposal_each(plain_scene, box_model, cy
         assert set(best.obj_ids) == {1, 2}  # shape, not this evidence, tells plain objects apart
 
 
+def test_per_plain_object_counts_the_windows_of_objects_without_colours(plain_scene, box_model, cylinder_model,
+                                                                         scene, duck_ape_library, lmo_models):
+    image, cam, masks, library = plain_scene
+    diam = {1: box_model.diameter_mm, 2: cylinder_model.diameter_mm}
+    boxes = lambda props: [p.box for p in props]  # noqa: E731
+    one = propose_regions(image, cam, library, diam, per_object=1)
+    assert boxes(propose_regions(image, cam, library, diam, per_object=4, per_plain_object=1)) == boxes(one)
+    assert boxes(propose_regions(image, cam, library, diam, per_object=1, per_plain_object=4)) == \
+        boxes(propose_regions(image, cam, library, diam, per_object=4))
+    # Objects with colours take per_object windows whatever per_plain_object says.
+    image, cam, _, _ = scene
+    diam = {k: lmo_models[k].diameter_mm for k in (1, 9)}
+    few, more = (propose_regions(image, cam, duck_ape_library, diam, per_object=n, per_plain_object=1) for n in (1, 4))
+    assert boxes(few) == boxes(propose_regions(image, cam, duck_ape_library, diam, per_object=1, per_plain_object=4))
+    assert len(more) > len(few)
+
+
 def test_grabcut_region_cuts_the_object(scene):
     image, cam, truths, masks = scene
     m = masks[9]

@@ -358,7 +358,8 @@ def estimate_cmd(
     out: Path = typer.Option(..., "--out", help="Output folder: <image>/poses.json, <image>/overlay.png, results.csv."),
     models: Optional[Path] = typer.Option(None, "--models", help="Models of the library's objects (default: where the library was built from)."),
     min_score: float = typer.Option(0.5, "--min-score", help="Drop detections scoring below this (0..1)."),
-    per_object: int = typer.Option(3, "--per-object", help="Region proposals per library object."),
+    per_object: int = typer.Option(5, "--per-object", help="Region proposals per library object with colours."),
+    per_plain_object: int = typer.Option(3, "--per-plain-object", help="Region proposals per library object without colours."),
     max_refine: int = typer.Option(8, "--max-refine", help="At most this many (region, object) pairs refined per image."),
     features: str = typer.Option("none", "--features", help="Fine-alignment features: none, bhog, shape-context, chamfer, ensemble."),
     no_refine: bool = typer.Option(False, "--no-refine", help="Nearest-exemplar poses, without fine alignment."),
@@ -377,8 +378,9 @@ def estimate_cmd(
     from finepose.data.io import read_camera, read_json
     from finepose.pipeline import PipelineOptions, estimate_images, image_file_size, list_images, proposal_sources, view_scorer
 
-    if workers < 1:
-        raise FineposeError(f"--workers must be at least 1, got {workers}")
+    for name, value in (("--workers", workers), ("--per-object", per_object), ("--per-plain-object", per_plain_object)):
+        if value < 1:
+            raise FineposeError(f"{name} must be at least 1, got {value}")
     plane = None
     if table is not None:
         plane = SupportPlane.from_dict(read_json(table, "table plane JSON"), str(table))  # any JSON: its own one-line errors
@@ -386,7 +388,7 @@ def estimate_cmd(
     cam = read_camera(camera, image_id=image_id, default_size=image_file_size(files[0]))
     lib = Library.load(library)
     ms = lib.load_models(models)
-    opts = PipelineOptions(per_object=per_object, max_refine=max_refine, features=features, refine=not no_refine,
+    opts = PipelineOptions(per_object=per_object, per_plain_object=per_plain_object, max_refine=max_refine, features=features, refine=not no_refine,
                            min_score=min_score, classical_too=proposal_sources(proposals)[1],
                            view_net=str(view_net) if view_net is not None else None)
     if view_net is not None:

@@ -31,7 +31,15 @@ class PipelineOptions:
     """Settings of :func:`find_objects`.
 
     Attributes:
-        per_object: proposals per library object (windows of its colour evidence).
+        per_object: proposals per library object with colours (windows of its colour evidence).
+            More windows find the objects whose colour a neighbour shares: synthetic LM-O full
+            tier, 3 -> 5: identification 0.805 -> 0.833, AR_MSPD 0.674 -> 0.697 (with a view
+            network 0.813 -> 0.856, 0.710 -> 0.735), real LM-O AR_MSPD 0.244 -> 0.251, at about
+            +0.5 s per image (docs/measurements.md, "Stop 48").
+        per_plain_object: likewise for the objects without colours, whose windows share one
+            evidence map (where the scene's dominant colours explain the pixels badly): more of
+            them crowd the plan with patches of clutter (synthetic YCB meshes, 3 -> 5: AR_MSPD
+            0.224 -> 0.188, identification 0.325 -> 0.282).
         candidates: candidate objects tried per proposal (the best by their coarse hypotheses).
             One: the refinements are better spent on more proposals than on a second candidate
             (full tier, against 2: real LM-O first 16 images AR_MSPD 0.117 -> 0.130, synthetic
@@ -138,6 +146,11 @@ class PipelineOptions:
             the lightness correlation of the rendered model with the image inside its outline
             (negative counted as 0): a region that merely has the object's colours and some
             outline fits the first, not the second.
+        max_hidden_fraction: an estimate whose silhouette better-scoring estimates in front of it
+            hide by more than this share is dropped: nothing of it is left to have been seen (a
+            second fit of an object far behind the first, inside its outline; the evaluation
+            counts objects at least 10% visible). Hidden by weaker ones it stays: they may be the
+            false ones.
         nms_iou: an estimate whose rendered silhouette overlaps a better one's by this IoU or more
             is dropped: two objects do not fill the same pixels.
         depth_range_mm: depths the objects may be at (sets the proposal window sizes).
@@ -148,7 +161,8 @@ class PipelineOptions:
             refinement segment, 0.087 holding it to the CNN's masks; synthetic 0.067 / 0.039).
     """
 
-    per_object: int = 3
+    per_object: int = 5
+    per_plain_object: int = 3
     candidates: int = 1
     colour_weight: float = 4.0
     top_k: int = 3
@@ -178,6 +192,7 @@ class PipelineOptions:
     features: str = "none"
     refine: bool = True
     min_score: float = 0.5
+    max_hidden_fraction: float = 0.9
     nms_iou: float = 0.3
     proposal_masks: tuple[str, ...] = ()
     depth_range_mm: tuple[float, float] = (300.0, 2000.0)
@@ -186,14 +201,16 @@ class PipelineOptions:
 def classical_proposals(image: np.ndarray, camera: Camera, library: Library, models: Mapping[int, ObjectModel],
                         options: PipelineOptions | None = None, threads: int = 1) -> list:
     """The classical region proposals the pipeline takes in ``image`` (H, W, 3) RGB uint8 for the
-    library's objects that have a model (``options``' ``per_object`` and ``depth_range_mm``; see
+    library's objects that have a model (``options``' ``per_object``, ``per_plain_object`` and
+    ``depth_range_mm``; see
     :func:`~finepose.propose.classical.propose_regions`)."""
     from finepose.propose.classical import propose_regions
 
     opt = options or PipelineOptions()
     lib_ids = [o for o in library.object_ids if o in models]
     return propose_regions(image, camera, library, {o: models[o].diameter_mm for o in lib_ids}, obj_ids=lib_ids,
-                           per_object=opt.per_object, depth_range_mm=opt.depth_range_mm, threads=threads)
+                           per_object=opt.per_object, per_plain_object=opt.per_plain_object,
+                           depth_range_mm=opt.depth_range_mm, threads=threads)
 
 
 def proposal_sources(proposals: str, what: str = "--proposals") -> tuple[bool, bool]:
@@ -229,7 +246,8 @@ def find_objects(
     the pose, ``score`` (0..1, see :class:`PipelineOptions`; the nearest-exemplar baseline gives the
     proposal's score instead), ``box`` (the projected model's visible box), ``coarse_pose``, and
     in ``extra``: ``mask`` (H, W bool, the pixels where this object is in front),
-    ``hidden_fraction`` (share of its silhouette that objects in front hide), ``in_front_of`` /
+    ``hidden_fraction`` (share of its silhouette that objects in front hide; at most
+    ``max_hidden_fraction``), ``in_front_of`` /
     ``behind`` (indices into the returned list), ``fit_score``, ``shading``, ``proposal_score``,
     ``exemplar``, ``roll_deg``.
     """
@@ -268,6 +286,11 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
     kept, sils, kept_meshes = _suppress(found, meshes, camera, renderer, opt)
     keep = [i for i, e in enumerate(kept) if e.score >= opt.min_score]
     _depth_order([kept[i] for i in keep], [sils[i] for i in keep], [kept_meshes[i] for i in keep], camera, renderer)
+    seen = [i for i in keep if kept[i].extra["hidden_by_better_fraction"] <= opt.max_hidden_fraction]
+    if len(seen) < len(keep):
+        # Fewer estimates hide less: the others' visible masks and order again.
+        keep = seen
+        _depth_order([kept[i] for i in keep], [sils[i] for i in keep], [kept_meshes[i] for i in keep], camera, renderer)
     kept = [kept[i] for i in keep]
     _forget_posed(renderer, meshes, models)
     elapsed = time.perf_counter() - t0
@@ -614,7 +637,8 @@ def _suppress(found: list[Estimate], meshes: Sequence[ObjectModel], camera: Came
 def _depth_order(ests: list[Estimate], alone: list[np.ndarray], meshes: Sequence[ObjectModel], camera: Camera,
                  renderer: Renderer) -> None:
     """Each estimate's visible mask and box, the share of its silhouette (``alone``, H x W each)
-    hidden, and who is in front of whom (``meshes``: the estimates' meshes)."""
+    hidden (by all and by better-scoring estimates), and who is in front of whom (``meshes``: the
+    estimates' meshes)."""
     if not ests:
         return
     res = renderer.render(camera, [(m, e.pose) for m, e in zip(meshes, ests)])
@@ -623,6 +647,9 @@ def _depth_order(ests: list[Estimate], alone: list[np.ndarray], meshes: Sequence
         hidden = alone[i] & ~vis
         e.extra["mask"] = vis
         e.extra["hidden_fraction"] = float(hidden.sum() / max(alone[i].sum(), 1))
+        front = res.mask[hidden] - 1
+        better = np.array([f.score > e.score for f in ests] + [False])[front]
+        e.extra["hidden_by_better_fraction"] = float(better.sum() / max(alone[i].sum(), 1))
         e.extra["behind"] = sorted({int(j) - 1 for j in np.unique(res.mask[hidden]) if j > 0 and j - 1 != i})
         e.box = mask_box(vis) or mask_box(alone[i])
     for i, e in enumerate(ests):

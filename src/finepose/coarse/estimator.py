@@ -29,6 +29,18 @@ def _library(models, library: str | None, views: str):
     return build_library(models, default_renderer(), views=views)
 
 
+def pipeline_settings(options: dict) -> dict:
+    """The :class:`~finepose.pipeline.PipelineOptions` fields among ``options`` (as ``--option``
+    gives them), removed from it and read in each field's type (:func:`coerce_option`)."""
+    from dataclasses import fields
+
+    from finepose.pipeline import PipelineOptions
+
+    names = {f.name: f for f in fields(PipelineOptions)}
+    defaults = PipelineOptions()
+    return {k: coerce_option(k, options.pop(k), getattr(defaults, k), names[k].type) for k in list(options) if k in names}
+
+
 @register_estimator
 class NearestExemplarEstimator(Estimator):
     """The pose of the best-scoring exemplar (and roll) in the box; no refinement."""
@@ -41,19 +53,13 @@ class NearestExemplarEstimator(Estimator):
 
     def __init__(self, models, library: str | None = None, views: str = "thesis", silhouette_weight: float = 0.0,
                  proposals: str = "classical", weights: str | None = None, crf: bool = False, processes: int = 1, **kw):
-        from dataclasses import fields
-
         from finepose.pipeline import PipelineOptions, proposal_sources
 
         cnn, classical_too = proposal_sources(proposals, "option proposals")
-        names = {f.name: f for f in fields(PipelineOptions)}
-        pipe = {k: kw.pop(k) for k in list(kw) if k in names}
+        pipe = pipeline_settings(kw)
         super().__init__(models, **kw)
         self.library = _library(models, library, views)
         self.silhouette_weight = float(silhouette_weight)
-        defaults = PipelineOptions()
-        for k, v in pipe.items():
-            pipe[k] = coerce_option(k, v, getattr(defaults, k), names[k].type)
         # The box tier's box is the object's exact visible box: its coarse search stays in it
         # unless ``--option box_search=true`` asks otherwise.
         self.box_search_box_tier = bool(pipe.get("box_search", False))

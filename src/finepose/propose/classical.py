@@ -309,6 +309,7 @@ def propose_regions(
     obj_ids: Sequence[int] | None = None,
     depth_range_mm: tuple[float, float] = (300.0, 2000.0),
     per_object: int = 2,
+    per_plain_object: int | None = None,
     region_px: int | None = None,
     min_area_px: int = 150,
     merge_iou: float = 0.6,
@@ -320,7 +321,8 @@ def propose_regions(
 
     Per object (``obj_ids``, default every object of the library): the ``per_object``
     best windows of :func:`candidate_windows` over the superpixel colour log-likelihood ratio (for
-    objects without colours: how badly the image's three dominant colours explain a superpixel), at
+    objects without colours, ``per_plain_object`` (default ``per_object``) windows over how badly
+    the image's three dominant colours explain a superpixel), at
     the sizes ``diameters_mm`` allows in ``camera`` for depths ``depth_range_mm``. A window's mask
     is its superpixels of positive ratio (the connected part at its centre), then, with
     ``grabcut``, cut again by GrabCut seeded with that mask in its box widened by a quarter; the cut
@@ -344,6 +346,7 @@ def propose_regions(
     missing = [o for o in ids if o not in diameters_mm]
     if missing:
         raise FineposeError(f"no diameter for object ids {missing}")
+    per_plain = per_object if per_plain_object is None else per_plain_object
     colored = [o for o in ids if o in library.colors]
     plain = [o for o in ids if o not in library.colors]
     H, W = image.shape[:2]
@@ -376,7 +379,7 @@ def propose_regions(
         q_sp = np.tanh(generic / 2.0)
         found = colour_regions(sp, generic, min_area_px=min_area_px)
         region_scores = [float((q_sp[idx] * sp.area_px[idx]).sum() / np.sqrt(sp.area_px[idx].sum())) for idx in found]
-        for k in np.argsort(region_scores)[::-1][: per_object * len(plain)]:
+        for k in np.argsort(region_scores)[::-1][: per_plain * len(plain)]:
             idx = found[k]
             member = np.zeros(len(sp), bool)
             member[idx] = True
@@ -399,7 +402,7 @@ def propose_regions(
         key = id(maps[o])
         if key not in painted:
             painted[key] = sp.paint(maps[o])
-        windows += [(o, box, score) for box, score in candidate_windows(painted[key], sides[o], top_n=per_object)]
+        windows += [(o, box, score) for box, score in candidate_windows(painted[key], sides[o], top_n=per_plain if o in plain else per_object)]
     # (evidence map, window) -> mask: objects sharing a map share windows. The cuts are
     # independent and GrabCut releases the GIL (and its RNG is per thread): threads share them.
     todo = list(dict.fromkeys((id(maps[o]), box) for o, box, _ in windows))
