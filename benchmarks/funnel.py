@@ -98,7 +98,8 @@ def main() -> None:
     text = "\n".join(lines) + "\n"
     print(text)
     out = Path(a.out) if a.out else Path(a.run_dir) / "funnel.md"
-    out.write_text(f"Loss funnel (`benchmarks/funnel.py {a.dataset} {a.library} {a.run_dir}`), share of targets "
+    opts = "".join(f" --option {o}" for o in a.option)
+    out.write_text(f"Loss funnel (`benchmarks/funnel.py {a.dataset} {a.library} {a.run_dir}{opts}`), share of targets "
                    "reaching each stage:\n\n" + text)
 
 
