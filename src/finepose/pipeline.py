@@ -33,9 +33,9 @@ class PipelineOptions:
     Attributes:
         per_object: proposals per library object with colours (windows of its colour evidence).
             More windows find the objects whose colour a neighbour shares: synthetic LM-O full
-            tier, 3 -> 5: identification 0.805 -> 0.833, AR_MSPD 0.674 -> 0.697 (with a view
-            network 0.813 -> 0.856, 0.710 -> 0.735), real LM-O AR_MSPD 0.244 -> 0.251, at about
-            +0.5 s per image (docs/measurements.md, "Stop 48").
+            tier, 3 -> 5 (with ``max_hidden_fraction``): identification 0.805 -> 0.830, AR_MSPD
+            0.674 -> 0.697 (with a view network 0.813 -> 0.853, 0.710 -> 0.735), real LM-O AR_MSPD
+            0.244 -> 0.251 at 1.50 -> 1.80 s per image (docs/measurements.md, "Stop 48").
         per_plain_object: likewise for the objects without colours, whose windows share one
             evidence map (where the scene's dominant colours explain the pixels badly): more of
             them crowd the plan with patches of clutter (synthetic YCB meshes, 3 -> 5: AR_MSPD
@@ -246,8 +246,8 @@ def find_objects(
     the pose, ``score`` (0..1, see :class:`PipelineOptions`; the nearest-exemplar baseline gives the
     proposal's score instead), ``box`` (the projected model's visible box), ``coarse_pose``, and
     in ``extra``: ``mask`` (H, W bool, the pixels where this object is in front),
-    ``hidden_fraction`` (share of its silhouette that objects in front hide; at most
-    ``max_hidden_fraction``), ``in_front_of`` /
+    ``hidden_fraction`` (share of its silhouette that objects in front hide; estimates hidden by
+    more than ``max_hidden_fraction`` by better-scoring ones are dropped), ``in_front_of`` /
     ``behind`` (indices into the returned list), ``fit_score``, ``shading``, ``proposal_score``,
     ``exemplar``, ``roll_deg``.
     """
