@@ -284,13 +284,15 @@ def _find_objects(image, camera, library, models, opt: PipelineOptions, proposal
     # Each estimate's rigid mesh (an articulated object's posed at its joint values).
     meshes = [rigid_model(models[e.obj_id], e.extra.get("joints")) for e in found]
     kept, sils, kept_meshes = _suppress(found, meshes, camera, renderer, opt)
+    def order(idx: list[int]) -> None:
+        _depth_order([kept[i] for i in idx], [sils[i] for i in idx], [kept_meshes[i] for i in idx], camera, renderer)
+
     keep = [i for i, e in enumerate(kept) if e.score >= opt.min_score]
-    _depth_order([kept[i] for i in keep], [sils[i] for i in keep], [kept_meshes[i] for i in keep], camera, renderer)
+    order(keep)
     seen = [i for i in keep if kept[i].extra["hidden_by_better_fraction"] <= opt.max_hidden_fraction]
     if len(seen) < len(keep):
-        # Fewer estimates hide less: the others' visible masks and order again.
         keep = seen
-        _depth_order([kept[i] for i in keep], [sils[i] for i in keep], [kept_meshes[i] for i in keep], camera, renderer)
+        order(keep)  # fewer estimates hide less: the others' visible masks and order again
     kept = [kept[i] for i in keep]
     _forget_posed(renderer, meshes, models)
     elapsed = time.perf_counter() - t0
@@ -642,13 +644,15 @@ def _depth_order(ests: list[Estimate], alone: list[np.ndarray], meshes: Sequence
     if not ests:
         return
     res = renderer.render(camera, [(m, e.pose) for m, e in zip(meshes, ests)])
+    # Each pixel's front estimate's score; -inf where the combined render shows none (silhouette
+    # edges the separate renders disagree on).
+    scores = np.array([e.score for e in ests] + [-np.inf])
     for i, e in enumerate(ests):
         vis = res.mask == i + 1
         hidden = alone[i] & ~vis
         e.extra["mask"] = vis
         e.extra["hidden_fraction"] = float(hidden.sum() / max(alone[i].sum(), 1))
-        front = res.mask[hidden] - 1
-        better = np.array([f.score > e.score for f in ests] + [False])[front]
+        better = scores[res.mask[hidden] - 1] > e.score
         e.extra["hidden_by_better_fraction"] = float(better.sum() / max(alone[i].sum(), 1))
         e.extra["behind"] = sorted({int(j) - 1 for j in np.unique(res.mask[hidden]) if j > 0 and j - 1 != i})
         e.box = mask_box(vis) or mask_box(alone[i])
