@@ -303,3 +303,46 @@ def test_a_known_table_tells_a_box_from_its_double(box_model, renderer):
     with ProposalPool(lib, models, 2) as pool:  # the table and the resting shapes reach its processes
         pooled = find_objects(image, cam, lib, models, PipelineOptions(), proposals=props, renderer=renderer, table=table, pool=pool)
     assert [(e.obj_id, e.pose.t.tolist()) for e in pooled] == [(e.obj_id, e.pose.t.tolist()) for e in found]
+
+
+class _SureViewNet:
+    """A stand-in view network sure of one (roll, exemplar) of the library."""
+
+    kernel = (8.0, 20.0)
+
+    def __init__(self, n_rolls: int, n_exemplars: int, roll: int, exemplar: int):
+        self.out = np.full((n_rolls, n_exemplars), -30.0)
+        self.out[roll, exemplar] = 0.0
+
+    def __call__(self, rgb, masks):
+        assert len(rgb) == len(self.out)
+        return self.out
+
+
+def test_view_check_lowers_the_score_of_a_pose_the_network_finds_unlikely(scene, duck_ape_library, lmo_models):
+    from finepose.cnn.views import exemplar_rotations, view_weights
+    from finepose.coarse.identify import library_rolls
+    from finepose.estimate import Estimate
+    from finepose.geometry import Pose
+    from finepose.geometry.viewpoint import ray_rotation
+    from finepose.pipeline import PipelineOptions, _view_check
+    from finepose.propose import Proposal
+
+    image, cam, truths, masks = scene
+    lib = duck_ape_library
+    rolls = library_rolls(lib)
+    duck = np.nonzero(lib.obj_ids == 9)[0]
+    R_rel = ray_rotation(truths[9].t).T @ truths[9].R
+    # the (roll, exemplar) that shows the true pose best
+    w = np.stack([view_weights(exemplar_rotations(lib, duck), R_rel, np.eye(3)[None], r) for r in rolls])
+    j, k = np.unravel_index(np.argmax(w), w.shape)
+    net = _SureViewNet(len(rolls), len(lib), int(j), int(duck[k]))
+    p = Proposal(masks[9], mask_box(masks[9]), 1.0, [(9, 1.0)])
+    opt = PipelineOptions(view_score_weight=0.5, view_score_floor=-3.0)
+    right = Estimate(9, truths[9], score=0.8)
+    _view_check(right, p, 9, image, lib, lmo_models, opt, net)
+    assert right.extra["view_log_prob"] > -3.0 and right.score == 0.8  # a likely pose keeps its score
+    flipped = Estimate(9, Pose(truths[9].R @ np.diag([-1.0, -1.0, 1.0]), truths[9].t), score=0.8)
+    _view_check(flipped, p, 9, image, lib, lmo_models, opt, net)
+    q = flipped.extra["view_log_prob"]
+    assert q < -20 and np.isclose(flipped.score, 0.8 * np.exp(-0.5 * (-3.0 - q)))

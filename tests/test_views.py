@@ -14,11 +14,12 @@ import torch._dynamo  # noqa: F401  (the optimizers load triton, which crashes o
 
 from finepose import FineposeError
 from finepose.cnn.views import (ViewCrops, ViewSampler, ViewTrainConfig, exemplar_rotations, load_view_scorer, model_symmetries,
-                                train_view_net, view_input, view_training_crops)
+                                pose_view_log_prob, train_view_net, view_input, view_training_crops, view_weights)
 from finepose.coarse.identify import coarse_hypotheses, exemplar_pose, library_rolls
 from finepose.coarse.library import square_crop
 from finepose.data.bop import BopDataset
 from finepose.data.synth import SynthConfig, generate
+from finepose.geometry.viewpoint import ray_rotation
 
 
 @pytest.fixture(scope="module")
@@ -116,6 +117,32 @@ def test_target_is_spread_over_the_exemplars_that_show_the_object(duck_ape_libra
     assert np.min(np.abs((sampler.good_rolls[0] - roll + 180) % 360 - 180)) < 1e-6
 
 
+def test_pose_view_log_prob_reads_the_network_at_a_pose(scene, duck_ape_library):
+    _, cam, _, _ = scene
+    lib = duck_ape_library
+    rolls = library_rolls(lib)
+    duck = np.nonzero(lib.obj_ids == 9)[0]
+    k = int(duck[np.argmin(np.abs(lib.elevation_deg[duck] - 25))])
+    j = 3
+    sure = np.full((len(rolls), len(lib)), -30.0)  # the network sure of exemplar k at roll j
+    sure[j, k] = 0.0
+    pose = exemplar_pose(lib, k, rolls[j], cam, (300.0, 200.0, 80.0, 90.0))
+    R_rel = ray_rotation(pose.t).T @ pose.R
+    one = np.eye(3)[None]
+    w = view_weights(exemplar_rotations(lib, duck), R_rel, one, rolls[j])
+    assert np.isclose(w.sum(), 1.0) and int(np.argmax(w)) == int(np.nonzero(duck == k)[0][0])
+    at = pose_view_log_prob(sure, rolls, lib, 9, R_rel, one)
+    assert np.isclose(at, np.log(w.max()), atol=1e-4)  # the exemplar's weight in the target of that pose
+    # turned half round about the view axis the pose is nowhere near what the network is sure of
+    half = np.diag([-1.0, -1.0, 1.0]) @ R_rel
+    assert pose_view_log_prob(sure, rolls, lib, 9, half, one) < -25
+    # ... unless a symmetry of the object makes the two the same
+    S = half.T @ R_rel
+    assert np.isclose(pose_view_log_prob(sure, rolls, lib, 9, half, np.stack([np.eye(3), S])), at, atol=1e-4)
+    # the other object's exemplars are not the duck's
+    assert pose_view_log_prob(sure, rolls, lib, 1, R_rel, one) < -25
+
+
 def test_view_network_trains_loads_and_refuses_foreign_files(tiny_scenes, lmo_models, duck_ape_library, renderer, tmp_path):
     from finepose.coarse import build_library
 
@@ -133,6 +160,10 @@ def test_view_network_trains_loads_and_refuses_foreign_files(tiny_scenes, lmo_mo
     rgb, m = ViewSampler(lib, one, {}, cfg).crop(0, 0.0, jitter=False)
     logp = scorer(np.stack([rgb, rgb]), np.stack([m, m]))
     assert logp.shape == (2, len(lib)) and np.all(logp <= 0) and np.allclose(logp[0], logp[1], atol=1e-5)
+    again = logp.copy()
+    logp[:] = 0.0  # the caller's array is its own: the same crops scored again give the same
+    assert np.array_equal(scorer(np.stack([rgb, rgb]), np.stack([m, m])), again)
+    assert not np.array_equal(scorer(np.stack([rgb, 255 - rgb]), np.stack([m, m]))[1], again[1])
     assert load_view_scorer(out, lib) is scorer  # loaded once per process
     other = build_library({1: lmo_models[1]}, renderer, views="ico1")
     with pytest.raises(FineposeError, match="another library"):
@@ -194,6 +225,8 @@ def test_cli_train_views_and_estimate_with_it(tiny_scenes, duck_ape_library, lmo
     r = run(*est, "--out", tmp_path / "est", "--view-net", out, "--workers", 1, "--max-refine", 1)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "est" / "results.csv").is_file()
+    found = [o for f in (tmp_path / "est").glob("*/poses.json") for o in json.loads(f.read_text())["objects"]]
+    assert all("view_log_prob" in o for o in found)  # the network's say on each pose
     bad = tmp_path / "bad.pt"
     bad.write_text("x")
     r = run(*est, "--out", tmp_path / "est2", "--view-net", bad)

@@ -98,6 +98,17 @@ class PipelineOptions:
             ``view_weight`` (see :func:`~finepose.coarse.identify.coarse_hypotheses`). None: the
             exemplars' HOG, outline and colour layout alone.
         view_weight: see ``view_net``.
+        view_score_weight, view_score_floor: with a view network, each refined estimate's
+            detection score is multiplied by exp(-view_score_weight x (view_score_floor - its
+            log-probability)) where its pose's log-probability
+            (:func:`~finepose.cnn.views.pose_view_log_prob`, ``extra["view_log_prob"]``) is
+            under ``view_score_floor``: a wrong object or a view the network has not seen there
+            loses to a better-seen estimate in the suppression. (Synthetic LM-O, stop 47's
+            network: identification 0.853 -> 0.861 on the test set, 0.878 -> 0.894 on the
+            separate set, at weight 0.6 0.889; on the separate set's first 20 images the correct
+            estimates scored -1.5 to -3.6, the wrong objects mostly -3.4 to -13. Refining again
+            from the hypotheses the network likes best where it finds a pose unlikely, tried
+            instead: 0.878 -> 0.868.)
         max_refine: at most this many (proposal, object) pairs are refined per image, the
             strongest proposals first (bounds the time per image).
         plan_fit_power: the proposals are refined in the order of their score times their
@@ -174,6 +185,8 @@ class PipelineOptions:
     choice_shading_weight: float = 0.5
     view_net: str | None = None
     view_weight: float = 2.0
+    view_score_weight: float = 0.3
+    view_score_floor: float = -3.0
     max_refine: int = 8
     plan_fit_power: float = 2.0
     classical_too: bool = False
@@ -473,10 +486,11 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
     the coarse scores filter, colour and appearance order what passes. Candidates without colours
     share one evidence map, so shape and appearance alone tell them apart. With a known
     ``table``, ``shapes`` holds every model's resting shape (made once by :func:`find_objects`)."""
-    from finepose.fine.refine import refine, shading_agreement, silhouette_iou
+    from finepose.fine.refine import silhouette_iou
 
     # The edges around the proposal serve the candidates' ranking and the prescreen alike.
     edges = _region_edges(image, p.box) if opt.refine else None
+    scorer = view_scorer(opt, library) if opt.refine else None
     ranked, hyps = rank_candidates(p, image, camera, library, models, opt, renderer, edges, table, shapes)
     out: list[Estimate] = []
     for o in ranked[:n_objects]:
@@ -500,21 +514,11 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
         # refinement (aligned briefly, the best fit finished): measured, 43% of targets within 6 deg
         # against 29% refining the best-screened hypothesis alone. The segmentation is refine's
         # own CRF (real LM-O full tier: AR_MSPD 0.105 against 0.081 with GrabCut's wide margins).
-        est = refine(image, camera, models[o], screened[0].pose, features=opt.features, renderer=renderer, init_joints=screened[0].joints,
-                     mask=p.mask if p.source in opt.proposal_masks else None,
-                     init_uncertainty=(30.0, 0.3, 0.3), max_iterations=opt.max_iterations,
-                     segment_max_side_px=opt.segment_max_side_px,
-                     other_starts=[h.start for h in screened[1:]],
-                     screen_iterations=opt.screen_iterations, finalists=opt.finalists, appearance=opt.appearance)
-        if not est.ok:
+        est = _refine_from(screened, p, o, image, camera, models, opt, renderer)
+        if est is None:
             continue
-        won = screened[est.extra.get("start", 0)] if est.extra.get("start", 0) < len(screened) else screened[0]
-        est.coarse_pose = won.pose
-        # The detection score: the outline's fit and the shading inside it (see PipelineOptions).
-        with posed_proxy(renderer, models[o], est.extra.get("joints")) as m:
-            shade = shading_agreement(renderer, camera, m, est.pose, image)
-        est.extra.update(fit_score=est.score, shading=shade, proposal_score=p.score, exemplar=won.exemplar, roll_deg=won.roll_deg)
-        est.score = 0.5 * (est.score + max(shade, 0.0))
+        if scorer is not None and est.extra.get("joints") is None:
+            _view_check(est, p, o, image, library, models, opt, scorer)
         if table is not None and o in shapes:
             from finepose.coarse.plane import plane_misfit, rest_on
 
@@ -525,6 +529,48 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
                 est.pose = rest_on(table, shapes[o], est.pose)
         out.append(est)
     return out
+
+
+def _refine_from(starts: Sequence, p: Proposal, o: int, image, camera, models, opt: PipelineOptions, renderer) -> Estimate | None:
+    """Object ``o`` refined in proposal ``p`` from coarse hypotheses ``starts`` (the first the main
+    start), scored as a detection; None where the refinement fails."""
+    from finepose.fine.refine import refine, shading_agreement
+
+    est = refine(image, camera, models[o], starts[0].pose, features=opt.features, renderer=renderer, init_joints=starts[0].joints,
+                 mask=p.mask if p.source in opt.proposal_masks else None,
+                 init_uncertainty=(30.0, 0.3, 0.3), max_iterations=opt.max_iterations,
+                 segment_max_side_px=opt.segment_max_side_px,
+                 other_starts=[h.start for h in starts[1:]],
+                 screen_iterations=opt.screen_iterations, finalists=opt.finalists, appearance=opt.appearance)
+    if not est.ok:
+        return None
+    won = starts[est.extra.get("start", 0)] if est.extra.get("start", 0) < len(starts) else starts[0]
+    est.coarse_pose = won.pose
+    # The detection score: the outline's fit and the shading inside it (see PipelineOptions).
+    with posed_proxy(renderer, models[o], est.extra.get("joints")) as m:
+        shade = shading_agreement(renderer, camera, m, est.pose, image)
+    est.extra.update(fit_score=est.score, shading=shade, proposal_score=p.score, exemplar=won.exemplar, roll_deg=won.roll_deg)
+    est.score = 0.5 * (est.score + max(shade, 0.0))
+    return est
+
+
+def _view_check(est: Estimate, p: Proposal, o: int, image, library: Library, models, opt: PipelineOptions, scorer) -> None:
+    """``est`` (of object ``o`` in proposal ``p``) given the view network's log-probability of its
+    pose (``extra["view_log_prob"]``), and its score lowered where that is under
+    ``opt.view_score_floor`` (see ``PipelineOptions.view_score_weight``)."""
+    from finepose.cnn.views import pose_view_log_prob
+    from finepose.coarse.identify import library_rolls, region_view_log_probs
+    from finepose.geometry.viewpoint import ray_rotation
+    from finepose.models.symmetry import symmetry_transforms
+
+    m = models[o]
+    syms = symmetry_transforms(m.symmetries_discrete, m.symmetries_continuous)[0]
+    rolls = library_rolls(library)
+    lp = region_view_log_probs(library, image, p.box, p.mask, scorer, rolls)
+    q = pose_view_log_prob(lp, rolls, library, o, ray_rotation(est.pose.t).T @ est.pose.R, syms, *scorer.kernel)
+    est.extra["view_log_prob"] = q
+    if np.isfinite(q):  # -inf: no exemplar near the pose at any roll, the network cannot tell
+        est.score *= float(np.exp(-opt.view_score_weight * max(opt.view_score_floor - q, 0.0)))
 
 
 class ProposalPool:

@@ -85,11 +85,13 @@ def _affine3(M: np.ndarray) -> np.ndarray:
     return np.vstack([M, [0.0, 0.0, 1.0]])
 
 
-def exemplar_rotations(library: "Library") -> np.ndarray:
-    """(E, 3, 3) each exemplar's rotation at roll 0 seen on the optical axis."""
+def exemplar_rotations(library: "Library", which: np.ndarray | None = None) -> np.ndarray:
+    """(E, 3, 3) each exemplar's rotation at roll 0 seen on the optical axis (only those of
+    indices ``which``, if given)."""
     from finepose.geometry.viewpoint import viewpoint_rotation
 
-    return np.stack([viewpoint_rotation(float(a), float(e), 0.0) for a, e in zip(library.azimuth_deg, library.elevation_deg)])
+    idx = np.arange(len(library)) if which is None else np.asarray(which)
+    return np.stack([viewpoint_rotation(float(library.azimuth_deg[i]), float(library.elevation_deg[i]), 0.0) for i in idx])
 
 
 @dataclass
@@ -218,15 +220,10 @@ class ViewSampler:
         """(E + 1,) the target of crop ``i`` turned by ``roll_deg``."""
         o = int(self.crops.obj_ids[i])
         ex = self.by_obj[o]
-        Rh = Rotation.from_euler("z", roll_deg, degrees=True).as_matrix() @ self.R0[ex]
-        T = (self.crops.rotations[i] @ self.syms[o]).reshape(-1, 9)  # every symmetric pose of the truth
-        tr = (T @ Rh.reshape(-1, 9).T).max(axis=0)  # trace(Rh^T T), the nearest symmetric pose
-        d = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
+        w = view_weights(self.R0[ex], self.crops.rotations[i], self.syms[o], roll_deg, self.cfg.sigma_deg, self.cfg.cut_deg)
         t = np.zeros(self.E + 1, np.float32)
-        near = d < self.cfg.cut_deg
-        if near.any():
-            w = np.exp(-0.5 * (d[near] / self.cfg.sigma_deg) ** 2)
-            t[ex[near]] = w / w.sum()
+        if w.any():
+            t[ex] = w
         else:
             t[self.E] = 1.0
         return t
@@ -278,6 +275,42 @@ class ViewSampler:
             masks.append(m)
             targets.append(self.target(int(i), roll))
         return view_input(np.stack(imgs), np.stack(masks)), np.stack(targets)
+
+
+def view_weights(R0: np.ndarray, R_rel: np.ndarray, symmetries: np.ndarray, roll_deg: float,
+                 sigma_deg: float = 8.0, cut_deg: float = 20.0) -> np.ndarray:
+    """(n,) how much each of one object's exemplars (rotations ``R0`` (n, 3, 3) at roll 0) shows the
+    pose ``R_rel`` (3, 3; relative to its ray, see :class:`ViewCrops`) when the crop is turned by
+    ``roll_deg``: exp(-d^2 / 2 sigma^2) for the exemplars within ``cut_deg`` of the nearest of its
+    ``symmetries`` (S, 3, 3), normalised to sum 1; all zero where none is that close. The
+    network's training target, and what :func:`pose_view_log_prob` weighs its output by."""
+    Rh = Rotation.from_euler("z", roll_deg, degrees=True).as_matrix() @ R0
+    T = (R_rel @ symmetries).reshape(-1, 9)  # every symmetric pose
+    tr = (T @ Rh.reshape(-1, 9).T).max(axis=0)  # trace(Rh^T T), the nearest symmetric pose
+    d = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
+    w = np.where(d < cut_deg, np.exp(-0.5 * (d / sigma_deg) ** 2), 0.0)
+    total = w.sum()
+    return (w / total if total > 0 else w).astype(np.float32)
+
+
+def pose_view_log_prob(log_probs: np.ndarray, rolls_deg: Sequence[float], library: "Library", obj_id: int,
+                       R_rel: np.ndarray, symmetries: np.ndarray, sigma_deg: float = 8.0, cut_deg: float = 20.0) -> float:
+    """How likely a view network finds a region to show object ``obj_id`` in pose ``R_rel`` (3, 3;
+    relative to the ray through the object, see :class:`ViewCrops`): from its (R, E)
+    log-probabilities ``log_probs`` of the region's crop turned by each of ``rolls_deg``, the best
+    over the rolls of log(sum of the exemplars' probabilities weighed by :func:`view_weights`).
+    -inf where no exemplar at any roll is within ``cut_deg``. (Synthetic LM-O test set, true
+    visible masks, 301 estimates of the right object: under -4 for 1 of the 235 within 6 deg of the
+    truth, for 21 of the 47 more than 20 deg off; the truth scores higher than the estimate in 28
+    of those 47.)"""
+    ex = np.nonzero(library.obj_ids == obj_id)[0]
+    R0 = exemplar_rotations(library, ex)
+    best = -np.inf
+    for r, lp in zip(rolls_deg, log_probs):
+        w = view_weights(R0, R_rel, symmetries, float(r), sigma_deg, cut_deg)
+        if w.any():
+            best = max(best, float(np.log(np.dot(w, np.exp(lp[ex])) + 1e-12)))
+    return best
 
 
 def model_symmetries(models: dict) -> dict[int, np.ndarray]:
@@ -344,18 +377,34 @@ class ViewScorer:
     library_digest: str
     net: object = field(repr=False)
     summary: dict = field(default_factory=dict)
+    _recent: dict = field(default_factory=dict, repr=False)
 
     def __call__(self, rgb: np.ndarray, masks: np.ndarray) -> np.ndarray:
         import torch
 
+        # The pipeline asks twice for a region's crops (its coarse hypotheses, then its refined
+        # estimates' view scores): the same crops are scored once.
+        key = hashlib.sha1(np.ascontiguousarray(rgb).tobytes() + np.ascontiguousarray(masks).tobytes()).hexdigest()
+        if key in self._recent:
+            return self._recent[key].copy()
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # called from each of the pipeline's processes, one core each
         try:
             with torch.no_grad():
                 z = self.net(torch.from_numpy(view_input(rgb, masks)))
-                return torch.log_softmax(z, 1)[:, :-1].numpy()
+                out = torch.log_softmax(z, 1)[:, :-1].numpy()
         finally:
             torch.set_num_threads(threads)
+        if len(self._recent) >= 8:
+            self._recent.pop(next(iter(self._recent)))
+        self._recent[key] = out
+        return out.copy()
+
+    @property
+    def kernel(self) -> tuple[float, float]:
+        """(sigma_deg, cut_deg) of the targets it was trained on (:func:`view_weights`)."""
+        cfg = self.summary.get("config", {})
+        return float(cfg.get("sigma_deg", ViewTrainConfig.sigma_deg)), float(cfg.get("cut_deg", ViewTrainConfig.cut_deg))
 
 
 _SCORERS: dict[tuple[str, int, str], ViewScorer] = {}

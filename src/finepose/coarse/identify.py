@@ -248,8 +248,7 @@ def coarse_hypotheses(
                 layout[..., ids == o] = zscore(-d[..., ids == o])
             scores = scores + colour_layout_weight * layout
     if view_scores is not None and view_weight and m8 is not None and image.ndim == 3:
-        # The region's own box (the first variant), every roll.
-        vs = view_scores(turned_crops(image, n, turns, boxes[:1]), turned_crops(m8, n, turns, boxes[:1]))[:, idx]
+        vs = region_view_log_probs(library, image, box, mask, view_scores, rolls)[:, idx]
         scores = scores + view_weight * zscore(np.broadcast_to(vs[None], (B, R, len(idx))))
     out: list[Hypothesis] = []
     cos_sep = np.cos(np.radians(min_separation_deg))
@@ -268,6 +267,24 @@ def coarse_hypotheses(
         if len(out) >= top_k:
             break
     return out
+
+
+def region_view_log_probs(library: Library, image: np.ndarray, box: Sequence[float], mask: np.ndarray,
+                          view_scores: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                          rolls_deg: Sequence[float] | None = None) -> np.ndarray:
+    """(R, E) a view network's log-probabilities (``view_scores``, see :func:`coarse_hypotheses`)
+    of the library's exemplars for the region ``box`` (x, y, w, h) of colour ``image`` cut out by
+    ``mask`` (H, W bool), its ``library.crop_px`` square crop turned by each of ``rolls_deg``
+    (default :func:`library_rolls`)."""
+    import cv2
+
+    rolls = library_rolls(library) if rolls_deg is None else tuple(float(r) for r in rolls_deg)
+    n = library.crop_px
+    bx = tuple(float(v) for v in box)
+    turns = [cv2.getRotationMatrix2D((n / 2.0, n / 2.0), float(r), 1.0) for r in rolls]
+    rgb, m8 = square_crop(image, bx, n), square_crop(mask.astype(np.uint8) * 255, bx, n)
+    return view_scores(np.stack([cv2.warpAffine(rgb, M, (n, n), flags=cv2.INTER_LINEAR) for M in turns]),
+                       np.stack([cv2.warpAffine(m8, M, (n, n), flags=cv2.INTER_LINEAR) for M in turns]))
 
 
 def _silhouette_ious(crops: np.ndarray, X: np.ndarray, X_area: np.ndarray) -> np.ndarray:

@@ -5,11 +5,14 @@ to camera, ``score`` (0..1), ``box`` ``[x, y, w, h]`` (px) of the visible part, 
 RLE (``{"size": [H, W], "counts": str}``, decodable with ``pycocotools.mask.decode``),
 ``hidden_fraction`` and the depth order (``behind`` / ``in_front_of``: indices into the list);
 articulated objects also ``joints`` (joint name -> value, rad or mm); found on a known table
-(``--table``) ``table_depth_misfit`` and ``table_tilt_deg`` (how far from resting on it).
+(``--table``) ``table_depth_misfit`` and ``table_tilt_deg`` (how far from resting on it); with a view
+network (``--view-net``) ``view_log_prob``, how likely the network finds the pose (null where no
+exemplar is near it).
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -60,6 +63,9 @@ def estimates_record(image: str, camera: Camera, estimates: Sequence[Estimate], 
         for k in ("table_depth_misfit", "table_tilt_deg"):  # found on a known table
             if k in e.extra:
                 objs[-1][k] = float(e.extra[k])
+        if "view_log_prob" in e.extra:  # with a view network; null where it cannot tell
+            q = float(e.extra["view_log_prob"])
+            objs[-1]["view_log_prob"] = q if math.isfinite(q) else None
     return {"format": POSES_FORMAT, "version": 1, "image": image, "width": camera.width, "height": camera.height,
             "K": camera.K.reshape(-1).tolist(), "time_s": time_s, "objects": objs}
 
