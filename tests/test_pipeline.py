@@ -325,7 +325,7 @@ def test_view_check_lowers_the_score_of_a_pose_the_network_finds_unlikely(scene,
     from finepose.estimate import Estimate
     from finepose.geometry import Pose
     from finepose.geometry.viewpoint import ray_rotation
-    from finepose.pipeline import PipelineOptions, _view_check
+    from finepose.pipeline import PipelineOptions, _pose_view, _view_check
     from finepose.propose import Proposal
 
     image, cam, truths, masks = scene
@@ -340,9 +340,10 @@ def test_view_check_lowers_the_score_of_a_pose_the_network_finds_unlikely(scene,
     p = Proposal(masks[9], mask_box(masks[9]), 1.0, [(9, 1.0)])
     opt = PipelineOptions(view_score_weight=0.5, view_score_floor=-3.0)
     right = Estimate(9, truths[9], score=0.8)
-    _view_check(right, p, 9, image, lib, lmo_models, opt, net)
+    view = _pose_view(p, 9, image, lib, lmo_models, net)
+    _view_check(right, view, opt)
     assert right.extra["view_log_prob"] > -3.0 and right.score == 0.8  # a likely pose keeps its score
     flipped = Estimate(9, Pose(truths[9].R @ np.diag([-1.0, -1.0, 1.0]), truths[9].t), score=0.8)
-    _view_check(flipped, p, 9, image, lib, lmo_models, opt, net)
+    _view_check(flipped, view, opt)
     q = flipped.extra["view_log_prob"]
     assert q < -20 and np.isclose(flipped.score, 0.8 * np.exp(-0.5 * (-3.0 - q)))

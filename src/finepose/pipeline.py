@@ -108,7 +108,8 @@ class PipelineOptions:
             separate set, at weight 0.6 0.889; on the separate set's first 20 images the correct
             estimates scored -1.5 to -3.6, the wrong objects mostly -3.4 to -13. Refining again
             from the hypotheses the network likes best where it finds a pose unlikely, tried
-            instead: 0.878 -> 0.868.)
+            instead: 0.878 -> 0.868; 0.1 x the log-probability in the ranking of a refinement's
+            starts too, tried: separate set AR_MSPD 0.762 -> 0.758, within 6 deg 0.667 -> 0.661.)
         max_refine: at most this many (proposal, object) pairs are refined per image, the
             strongest proposals first (bounds the time per image).
         plan_fit_power: the proposals are refined in the order of their score times their
@@ -514,11 +515,12 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
         # refinement (aligned briefly, the best fit finished): measured, 43% of targets within 6 deg
         # against 29% refining the best-screened hypothesis alone. The segmentation is refine's
         # own CRF (real LM-O full tier: AR_MSPD 0.105 against 0.081 with GrabCut's wide margins).
+        view = _pose_view(p, o, image, library, models, scorer) if scorer is not None and mine[0].joints is None else None
         est = _refine_from(screened, p, o, image, camera, models, opt, renderer)
         if est is None:
             continue
-        if scorer is not None and est.extra.get("joints") is None:
-            _view_check(est, p, o, image, library, models, opt, scorer)
+        if view is not None:
+            _view_check(est, view, opt)
         if table is not None and o in shapes:
             from finepose.coarse.plane import plane_misfit, rest_on
 
@@ -554,10 +556,9 @@ def _refine_from(starts: Sequence, p: Proposal, o: int, image, camera, models, o
     return est
 
 
-def _view_check(est: Estimate, p: Proposal, o: int, image, library: Library, models, opt: PipelineOptions, scorer) -> None:
-    """``est`` (of object ``o`` in proposal ``p``) given the view network's log-probability of its
-    pose (``extra["view_log_prob"]``), and its score lowered where that is under
-    ``opt.view_score_floor`` (see ``PipelineOptions.view_score_weight``)."""
+def _pose_view(p: Proposal, o: int, image, library: Library, models, scorer) -> Callable:
+    """pose -> the view network's log-probability (:func:`~finepose.cnn.views.pose_view_log_prob`)
+    of object ``o`` in that pose in proposal ``p``'s region (one network call per region)."""
     from finepose.cnn.views import pose_view_log_prob
     from finepose.coarse.identify import library_rolls, region_view_log_probs
     from finepose.geometry.viewpoint import ray_rotation
@@ -567,7 +568,14 @@ def _view_check(est: Estimate, p: Proposal, o: int, image, library: Library, mod
     syms = symmetry_transforms(m.symmetries_discrete, m.symmetries_continuous)[0]
     rolls = library_rolls(library)
     lp = region_view_log_probs(library, image, p.box, p.mask, scorer, rolls)
-    q = pose_view_log_prob(lp, rolls, library, o, ray_rotation(est.pose.t).T @ est.pose.R, syms, *scorer.kernel)
+    return lambda pose: pose_view_log_prob(lp, rolls, library, o, ray_rotation(pose.t).T @ pose.R, syms, *scorer.kernel)
+
+
+def _view_check(est: Estimate, view: Callable, opt: PipelineOptions) -> None:
+    """``est`` given the view network's log-probability of its pose (``view``, see
+    :func:`_pose_view`; ``extra["view_log_prob"]``), and its score lowered where that is under
+    ``opt.view_score_floor`` (see ``PipelineOptions.view_score_weight``)."""
+    q = view(est.pose)
     est.extra["view_log_prob"] = q
     if np.isfinite(q):  # -inf: no exemplar near the pose at any roll, the network cannot tell
         est.score *= float(np.exp(-opt.view_score_weight * max(opt.view_score_floor - q, 0.0)))
