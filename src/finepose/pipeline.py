@@ -515,12 +515,11 @@ def _estimate_proposal(p: Proposal, n_objects: int, image, camera, library, mode
         # refinement (aligned briefly, the best fit finished): measured, 43% of targets within 6 deg
         # against 29% refining the best-screened hypothesis alone. The segmentation is refine's
         # own CRF (real LM-O full tier: AR_MSPD 0.105 against 0.081 with GrabCut's wide margins).
-        view = _pose_view(p, o, image, library, models, scorer) if scorer is not None and mine[0].joints is None else None
         est = _refine_from(screened, p, o, image, camera, models, opt, renderer)
         if est is None:
             continue
-        if view is not None:
-            _view_check(est, view, opt)
+        if scorer is not None and mine[0].joints is None:
+            _view_check(est, _pose_view(p, o, image, library, models, scorer), opt)
         if table is not None and o in shapes:
             from finepose.coarse.plane import plane_misfit, rest_on
 
