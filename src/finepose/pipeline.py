@@ -97,7 +97,10 @@ class PipelineOptions:
             :mod:`finepose.cnn.views`) joins the coarse score of every proposal's hypotheses, times
             ``view_weight`` (see :func:`~finepose.coarse.identify.coarse_hypotheses`). None: the
             exemplars' HOG, outline and colour layout alone.
-        view_weight: see ``view_net``.
+        view_weight: see ``view_net``. 3 since stop 49 (2 before; with stop 49's 10000-step
+            LM-O network and the score check below, synthetic LM-O test AR_MSPD 0.766 -> 0.779,
+            within 6 deg 0.697 -> 0.708, separate set 0.759 -> 0.782; YCB with stop 46's
+            network 0.293 -> 0.308, identification 0.388 -> 0.405).
         view_score_weight, view_score_floor: with a view network, each refined estimate's
             detection score is multiplied by exp(-view_score_weight x (view_score_floor - its
             log-probability)) where its pose's log-probability
@@ -185,7 +188,7 @@ class PipelineOptions:
     choice_gradient_weight: float = 1.0
     choice_shading_weight: float = 0.5
     view_net: str | None = None
-    view_weight: float = 2.0
+    view_weight: float = 3.0
     view_score_weight: float = 0.3
     view_score_floor: float = -3.0
     max_refine: int = 8

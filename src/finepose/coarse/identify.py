@@ -153,7 +153,7 @@ def coarse_hypotheses(
     min_separation_deg: float = 20.0,
     box_search: bool = False,
     view_scores: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
-    view_weight: float = 2.0,
+    view_weight: float = 3.0,
 ) -> list[Hypothesis]:
     """Score the region ``box`` of ``image`` against the exemplars (of ``obj_ids``, default all) at
     every roll (``rolls_deg``, default :func:`library_rolls`), best first. A roll is tried by turning
