@@ -561,13 +561,11 @@ def _refine_from(starts: Sequence, p: Proposal, o: int, image, camera, models, o
 def _pose_view(p: Proposal, o: int, image, library: Library, models, scorer) -> Callable:
     """pose -> the view network's log-probability (:func:`~finepose.cnn.views.pose_view_log_prob`)
     of object ``o`` in that pose in proposal ``p``'s region (one network call per region)."""
-    from finepose.cnn.views import pose_view_log_prob
+    from finepose.cnn.views import model_symmetries, pose_view_log_prob
     from finepose.coarse.identify import library_rolls, region_view_log_probs
     from finepose.geometry.viewpoint import ray_rotation
-    from finepose.models.symmetry import symmetry_transforms
 
-    m = models[o]
-    syms = symmetry_transforms(m.symmetries_discrete, m.symmetries_continuous)[0]
+    syms = model_symmetries({o: models[o]})[o]
     rolls = library_rolls(library)
     lp = region_view_log_probs(library, image, p.box, p.mask, scorer, rolls)
     return lambda pose: pose_view_log_prob(lp, rolls, library, o, ray_rotation(pose.t).T @ pose.R, syms, *scorer.kernel)
